@@ -1,0 +1,3 @@
+from mmbuild.cli import main
+
+raise SystemExit(main())
