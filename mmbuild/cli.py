@@ -1,0 +1,194 @@
+"""The ``mmbuild`` command line: one subcommand per stage.
+
+    mmbuild unwrap SCAN... -o OUT [--projection cylindrical|spherical] [--size 1024]
+    mmbuild synth -o OUT [-n 5] [--vertices 30000]   # write built-in synthetic scans
+    mmbuild demo -o OUT                              # synthetic scans -> UV images
+    mmbuild bench [--quick]                          # timing table of every stage
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import sys
+import time
+from pathlib import Path
+
+log = logging.getLogger("mmbuild.cli")
+
+
+def _progress(iterable, desc: str, total=None, quiet=False):
+    from tqdm import tqdm
+
+    return tqdm(iterable, desc=desc, total=total, disable=quiet, unit="scan", dynamic_ncols=True)
+
+
+def _write_failed(out: Path, failed: list) -> None:
+    from mmbuild.uvmap import _atomic_json
+
+    path = out / "failed.json"
+    if failed:
+        _atomic_json(path, failed)
+    elif path.exists():
+        path.unlink()
+
+
+def unwrap_files(paths, out, *, projection="cylindrical", size=1024, orientation="auto",
+                 texture=None, quiet=False) -> tuple[list, list]:
+    """Unwrap scan files into ``out``; returns (written json paths, failures)."""
+    from mmbuild.io import load_mesh
+    from mmbuild.mesh import MmbuildError
+    from mmbuild.rasterise import UVRasteriser
+    from mmbuild.uvmap import save_uv_images, unwrap_scan
+
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    done, failed = [], []
+    with UVRasteriser() as rast:
+        for p in _progress(paths, "unwrap", quiet=quiet):
+            try:
+                mesh = load_mesh(p, texture=texture)
+                images = unwrap_scan(mesh, projection=projection, size=size, orientation=orientation,
+                                     rasteriser=rast)
+                files = save_uv_images(out, images)
+                done.append(files["json"])
+                log.info("%s: %.1f%% covered, %.2f%% folded", p, 100 * images.mask.mean(),
+                         100 * images.fold_fraction)
+            except (MmbuildError, ValueError, OSError) as exc:
+                log.error("skipping %s: %s", p, exc)
+                failed.append({"scan": str(p), "error": str(exc)})
+    _write_failed(out, failed)
+    return done, failed
+
+
+def _cmd_unwrap(args) -> int:
+    done, failed = unwrap_files(args.scans, args.output, projection=args.projection, size=args.size,
+                                orientation=args.orientation, texture=args.texture, quiet=args.quiet)
+    print(f"unwrapped {len(done)} scan(s) into {args.output}" +
+          (f"; {len(failed)} failed (see {Path(args.output) / 'failed.json'})" if failed else ""))
+    return 0 if done or not failed else 1
+
+
+def write_synthetic(out, *, n=5, n_vertices=30000, seed=0, mouth_hole=False, noise_mm=0.0,
+                    atlas="shuffled", quiet=False) -> list:
+    """Write ``n`` built-in synthetic scans (OBJ + MTL + PNG + landmarks + ground truth)."""
+    import numpy as np
+
+    from mmbuild.io import save_landmarks, save_mesh_obj
+    from mmbuild.synth import make_face
+
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    rng = np.random.default_rng(seed)
+    paths = []
+    for i in _progress(range(n), "synth", quiet=quiet):
+        face = make_face(identity=rng.standard_normal(10) if i else None, n_vertices=n_vertices,
+                         mouth_hole=mouth_hole, noise_mm=noise_mm, pose="random",
+                         seed=int(rng.integers(2**31)), atlas=atlas)
+        name = f"face_{i:03d}"
+        mesh = face.mesh.replace(name=name)
+        obj = out / f"{name}.obj"
+        save_mesh_obj(obj, mesh)
+        save_landmarks(out / f"{name}.ljson", mesh.landmarks)
+        np.save(out / f"{name}.gt_st.npy", face.st)
+        paths.append(obj)
+    return paths
+
+
+def _cmd_synth(args) -> int:
+    paths = write_synthetic(args.output, n=args.n, n_vertices=args.vertices, seed=args.seed,
+                            mouth_hole=args.mouth_hole, noise_mm=args.noise, quiet=args.quiet)
+    print(f"wrote {len(paths)} synthetic scan(s) into {args.output}")
+    return 0
+
+
+def _cmd_demo(args) -> int:
+    out = Path(args.output)
+    t0 = time.perf_counter()
+    scans = write_synthetic(out / "scans", n=args.n, n_vertices=args.vertices, seed=args.seed,
+                            quiet=args.quiet)
+    done, failed = unwrap_files(scans, out / "uv", size=args.size, quiet=args.quiet)
+    summary = []
+    for j in done:
+        meta = json.loads(Path(j).read_text())
+        summary.append((meta["name"], meta["coverage"], meta["fold_fraction"]))
+    print(f"demo: {len(scans)} synthetic scans -> {out / 'scans'}, UV images -> {out / 'uv'} "
+          f"({time.perf_counter() - t0:.1f} s)")
+    for name, cov, fold in summary:
+        print(f"  {name}: {100 * cov:5.1f}% of the UV image covered, {100 * fold:.2f}% faces folded")
+    return 0 if not failed else 1
+
+
+def _cmd_bench(args) -> int:
+    from mmbuild.bench import run_bench
+
+    print(run_bench(quick=args.quick, sizes=args.sizes, vertices=args.vertices))
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    from mmbuild import __version__
+
+    p = argparse.ArgumentParser(prog="mmbuild", description="Build 3D morphable models from textured "
+                                "face scans by UV-space image warping.")
+    p.add_argument("--version", action="version", version=f"mmbuild {__version__}")
+    p.add_argument("-v", "--verbose", action="count", default=0, help="more log output (-vv: debug)")
+    p.add_argument("-q", "--quiet", action="store_true", help="no progress bars")
+    sub = p.add_subparsers(dest="command", required=True)
+
+    u = sub.add_parser("unwrap", help="scans -> contiguous UV shape/normal/mask/texture images")
+    u.add_argument("scans", nargs="+", type=Path, help="mesh files (OBJ, PLY, GLB/glTF, OFF)")
+    u.add_argument("-o", "--output", type=Path, required=True)
+    u.add_argument("--projection", choices=("cylindrical", "spherical"), default="cylindrical")
+    u.add_argument("--size", type=int, default=1024, help="UV image size in pixels (square)")
+    u.add_argument("--orientation", choices=("auto", "procrustes", "keep", "pca"), default="auto",
+                   help="auto: Procrustes onto the canonical 68 landmarks when present, else keep")
+    u.add_argument("--texture", type=Path, default=None, help="texture image for scans without one")
+    u.set_defaults(func=_cmd_unwrap)
+
+    s = sub.add_parser("synth", help="write built-in synthetic textured faces with landmarks")
+    s.add_argument("-o", "--output", type=Path, required=True)
+    s.add_argument("-n", type=int, default=5)
+    s.add_argument("--vertices", type=int, default=30000)
+    s.add_argument("--seed", type=int, default=0)
+    s.add_argument("--mouth-hole", action="store_true")
+    s.add_argument("--noise", type=float, default=0.0, help="normal noise in mm")
+    s.set_defaults(func=_cmd_synth)
+
+    d = sub.add_parser("demo", help="run the pipeline on built-in synthetic faces")
+    d.add_argument("-o", "--output", type=Path, default=Path("demo_out"))
+    d.add_argument("-n", type=int, default=4)
+    d.add_argument("--vertices", type=int, default=30000)
+    d.add_argument("--size", type=int, default=1024)
+    d.add_argument("--seed", type=int, default=0)
+    d.set_defaults(func=_cmd_demo)
+
+    b = sub.add_parser("bench", help="print a timing table of the pipeline stages")
+    b.add_argument("--quick", action="store_true", help="small sizes only (a smoke run)")
+    b.add_argument("--sizes", type=int, nargs="+", default=None)
+    b.add_argument("--vertices", type=int, nargs="+", default=None)
+    b.set_defaults(func=_cmd_bench)
+    return p
+
+
+def main(argv=None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    level = logging.WARNING - 10 * min(args.verbose, 2)
+    logging.basicConfig(level=level, format="%(levelname)s %(name)s: %(message)s")
+    try:
+        return int(args.func(args) or 0)
+    except KeyboardInterrupt:
+        return 130
+    except Exception as exc:  # noqa: BLE001 - a CLI reports, it does not trace back
+        from mmbuild.mesh import MmbuildError
+
+        if isinstance(exc, (MmbuildError, FileNotFoundError)) and not args.verbose:
+            print(f"mmbuild: error: {exc}", file=sys.stderr)
+            return 2
+        raise
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,47 @@
+"""Analytic test meshes (closed-form surfaces, so expected UVs and positions are exact)."""
+
+import numpy as np
+
+
+def cylinder(radius=50.0, height=120.0, n_theta=96, n_y=40, *, closed=True, theta_range=None):
+    """A cylinder around the y axis, vertices at (r sin θ, y, r cos θ), faces facing outwards.
+
+    Returns vertices (n, 3), faces (m, 3), theta (n,), y (n,).
+    """
+    if theta_range is None:
+        th = -np.pi + 2 * np.pi * (np.arange(n_theta) + 0.5) / n_theta
+    else:
+        th = np.linspace(theta_range[0], theta_range[1], n_theta)
+        closed = False
+    ys = np.linspace(-height / 2, height / 2, n_y)
+    T, Y = np.meshgrid(th, ys)  # (n_y, n_theta)
+    v = np.stack([radius * np.sin(T), Y, radius * np.cos(T)], axis=-1).reshape(-1, 3)
+    idx = np.arange(n_y * n_theta).reshape(n_y, n_theta)
+    cols = n_theta if closed else n_theta - 1
+    faces = []
+    for j in range(cols):
+        j1 = (j + 1) % n_theta
+        a, b = idx[:-1, j], idx[:-1, j1]
+        c, d = idx[1:, j], idx[1:, j1]
+        # counter-clockwise seen from outside: theta grows to the right, y up
+        faces.append(np.stack([a, b, d], 1))
+        faces.append(np.stack([a, d, c], 1))
+    return v, np.concatenate(faces).astype(np.int64), T.ravel(), Y.ravel()
+
+
+def uv_sphere(radius=50.0, n_phi=96, n_el=48):
+    """A latitude/longitude sphere without pole vertices (rings from -80° to 80°)."""
+    ph = -np.pi + 2 * np.pi * (np.arange(n_phi) + 0.5) / n_phi
+    el = np.linspace(-np.radians(80), np.radians(80), n_el)
+    P, E = np.meshgrid(ph, el)
+    v = np.stack([radius * np.cos(E) * np.sin(P), radius * np.sin(E), radius * np.cos(E) * np.cos(P)],
+                 axis=-1).reshape(-1, 3)
+    idx = np.arange(n_el * n_phi).reshape(n_el, n_phi)
+    faces = []
+    for j in range(n_phi):
+        j1 = (j + 1) % n_phi
+        a, b = idx[:-1, j], idx[:-1, j1]
+        c, d = idx[1:, j], idx[1:, j1]
+        faces.append(np.stack([a, b, d], 1))
+        faces.append(np.stack([a, d, c], 1))
+    return v, np.concatenate(faces).astype(np.int64), P.ravel(), E.ravel()
