@@ -254,3 +254,85 @@ def vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
     length = np.linalg.norm(out, axis=1, keepdims=True)
     return np.divide(out, length, out=np.zeros_like(out), where=length > 0)
 
+
+
+def _closest_on_triangles(p, a, b, c):
+    """Closest points on triangles (a, b, c) to points p, all (k, 3): returns barycentrics (k, 3).
+
+    Ericson, *Real-Time Collision Detection*, 5.1.5, vectorised.
+    """
+    ab, ac, ap = b - a, c - a, p - a
+    d1, d2 = (ab * ap).sum(1), (ac * ap).sum(1)
+    bp = p - b
+    d3, d4 = (ab * bp).sum(1), (ac * bp).sum(1)
+    cp = p - c
+    d5, d6 = (ab * cp).sum(1), (ac * cp).sum(1)
+    va = d3 * d6 - d5 * d4
+    vb = d5 * d2 - d1 * d6
+    vc = d1 * d4 - d3 * d2
+    denom = va + vb + vc
+    with np.errstate(divide="ignore", invalid="ignore"):
+        v = vb / denom
+        w = vc / denom
+        bary = np.stack([1 - v - w, v, w], 1)
+        # edge and vertex regions, most specific last
+        t_ab = d1 / (d1 - d3)
+        t_ac = d2 / (d2 - d6)
+        t_bc = (d4 - d3) / ((d4 - d3) + (d5 - d6))
+    region_ab = (vc <= 0) & (d1 >= 0) & (d3 <= 0)
+    region_ac = (vb <= 0) & (d2 >= 0) & (d6 <= 0)
+    region_bc = (va <= 0) & ((d4 - d3) >= 0) & ((d5 - d6) >= 0)
+    bary[region_ab] = np.stack([1 - t_ab, t_ab, 0 * t_ab], 1)[region_ab]
+    bary[region_ac] = np.stack([1 - t_ac, 0 * t_ac, t_ac], 1)[region_ac]
+    bary[region_bc] = np.stack([0 * t_bc, 1 - t_bc, t_bc], 1)[region_bc]
+    va_, vb_, vc_ = (d1 <= 0) & (d2 <= 0), (d3 >= 0) & (d4 <= d3), (d6 >= 0) & (d5 <= d6)
+    bary[va_] = [1, 0, 0]
+    bary[vb_] = [0, 1, 0]
+    bary[vc_] = [0, 0, 1]
+    return np.nan_to_num(bary, nan=1 / 3)
+
+
+def closest_points(vertices: np.ndarray, faces: np.ndarray, points: np.ndarray, *, candidates: int = 24):
+    """Closest points on a triangle mesh surface.
+
+    Candidate faces are those whose centroids are nearest to each query
+    (``candidates`` of them); exact on reasonably uniform meshes, where the
+    nearest face is always among the nearest centroids.
+
+    Parameters
+    ----------
+    vertices : (n, 3) float64
+    faces : (m, 3) int64
+    points : (p, 3) float64
+    candidates : int
+
+    Returns
+    -------
+    closest : (p, 3) float64
+    face : (p,) int64
+    bary : (p, 3) float64
+        Barycentric coordinates of ``closest`` in ``face``.
+    """
+    from scipy.spatial import cKDTree
+
+    v = np.asarray(vertices, dtype=np.float64)
+    f = np.asarray(faces, dtype=np.int64)
+    q = np.asarray(points, dtype=np.float64)
+    if q.ndim != 2 or q.shape[1] != 3:
+        raise ValueError(f"points must have shape (p, 3), got {q.shape}")
+    k = int(min(candidates, len(f)))
+    _, cand = cKDTree(v[f].mean(1)).query(q, k=k)
+    cand = cand.reshape(len(q), k)
+    best_d = np.full(len(q), np.inf)
+    best_f = np.zeros(len(q), np.int64)
+    best_b = np.zeros((len(q), 3))
+    for j in range(k):
+        fi = cand[:, j]
+        tri = v[f[fi]]
+        b = _closest_on_triangles(q, tri[:, 0], tri[:, 1], tri[:, 2])
+        x = (b[:, :, None] * tri).sum(1)
+        d = ((x - q) ** 2).sum(1)
+        better = d < best_d
+        best_d[better], best_f[better], best_b[better] = d[better], fi[better], b[better]
+    closest = (best_b[:, :, None] * v[f[best_f]]).sum(1)
+    return closest, best_f, best_b

@@ -129,3 +129,21 @@ def test_pca_heuristic_orientation():
     R = random_rotation(rng)
     est = heuristic_rotation(pts @ R.T, method="pca")
     assert np.allclose(est @ R, np.eye(3), atol=0.05)
+
+
+def test_closest_points_on_a_mesh_match_brute_force():
+    from mmbuild.mesh import closest_points
+    from meshes import cylinder
+
+    v, f, _, _ = cylinder(radius=30, n_theta=24, n_y=8, theta_range=(-1, 1))
+    rng = np.random.default_rng(0)
+    q = rng.uniform([-30, -70, 0], [30, 70, 40], (200, 3))
+    c, fi, b = closest_points(v, f, q, candidates=len(f))
+    # brute force over a dense sampling of every triangle
+    s = rng.dirichlet([1, 1, 1], 300)
+    samples = np.einsum("sk,fkd->fsd", s, v[f]).reshape(-1, 3)
+    d_brute = np.sqrt(((q[:, None] - samples[None]) ** 2).sum(-1)).min(1)
+    d = np.linalg.norm(c - q, axis=1)
+    assert (d <= d_brute + 1e-9).all() and np.abs(d - d_brute).max() < 1.5
+    assert np.allclose((b[:, :, None] * v[f[fi]]).sum(1), c)
+    assert (b >= -1e-12).all() and np.allclose(b.sum(1), 1)

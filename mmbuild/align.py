@@ -1,0 +1,239 @@
+"""Aligning scans' UV images onto one reference layout (TPS on landmarks, then groupwise flow).
+
+For each scan the alignment is a *backward map* ``map_xy`` on the reference
+image: ``map_xy[y, x]`` is the position in that scan's UV image that
+corresponds to reference pixel ``(x, y)`` (:mod:`mmbuild.tps` conventions).
+
+1. :func:`reference_landmarks` — the reference layout is the mean of the
+   scans' landmark pixels (all scans share one :class:`~mmbuild.unwrap.UVLayout`).
+2. :func:`tps_map` — Bookstein TPS through the landmark pairs.
+3. :func:`groupwise_flow` — the reference appearance is the (masked) mean of
+   the warped scans, re-estimated after every round; each round estimates, for
+   every scan, the optical flow between its currently warped image (source) and
+   that mean (target) and composes it into the scan's map. Scans stream
+   through (``load`` callbacks and a map store), so only one scan's images are
+   in memory at a time.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+from typing import Callable
+
+import cv2
+import numpy as np
+
+from mmbuild.flow import compose_maps, estimate_flow
+from mmbuild.tps import dense_map, fit_tps, warp_image, warp_mask
+from mmbuild.unwrap import UVLayout, project
+
+__all__ = ["landmark_pixels", "reference_landmarks", "tps_map", "flow_feature", "FlowRound",
+           "groupwise_flow", "warp_with_map"]
+
+log = logging.getLogger(__name__)
+
+
+def landmark_pixels(placed_landmarks: np.ndarray, layout: UVLayout, size) -> np.ndarray:
+    """Pixel positions of placed landmarks in a UV image.
+
+    Parameters
+    ----------
+    placed_landmarks : (L, 3) float64
+    layout : UVLayout
+    size : (int, int)
+        ``(H, W)``.
+
+    Returns
+    -------
+    (L, 2) float64
+        ``(x = column, y = row)``.
+    """
+    c = project(np.asarray(placed_landmarks, dtype=np.float64), layout.projection)
+    return layout.uv_to_pixel(layout.to_uv(c), size)
+
+
+def reference_landmarks(landmark_pixels_all: np.ndarray) -> np.ndarray:
+    """The reference layout's landmarks: the mean over scans.
+
+    Parameters
+    ----------
+    landmark_pixels_all : (N, L, 2) float64
+
+    Returns
+    -------
+    (L, 2) float64
+    """
+    a = np.asarray(landmark_pixels_all, dtype=np.float64)
+    if a.ndim != 3 or a.shape[2] != 2 or a.shape[0] < 1:
+        raise ValueError(f"landmark_pixels_all must have shape (N, L, 2), got {a.shape}")
+    return a.mean(axis=0)
+
+
+def tps_map(scan_pixels: np.ndarray, ref_pixels: np.ndarray, size, *, regularisation: float = 0.0,
+            stride: int = 8) -> np.ndarray:
+    """Dense backward map (reference pixel -> scan pixel) of the landmark TPS.
+
+    Parameters
+    ----------
+    scan_pixels, ref_pixels : (L, 2) float64
+    size : (int, int)
+    regularisation : float
+    stride : int
+
+    Returns
+    -------
+    (H, W, 2) float32
+    """
+    tps = fit_tps(ref_pixels, scan_pixels, regularisation=regularisation)
+    return dense_map(tps, size, stride=stride)
+
+
+def flow_feature(texture: np.ndarray | None, normals: np.ndarray | None, *,
+                 channels=("texture",)) -> np.ndarray:
+    """The image optical flow is estimated on.
+
+    Parameters
+    ----------
+    texture : (H, W, C) float32 or None
+    normals : (H, W, 3) float32 or None
+    channels : tuple of {"texture", "normals"}
+        ``"texture"``: luminance; ``"normals"``: the normal's x and y components
+        (shape detail where texture has none).
+
+    Returns
+    -------
+    (H, W, K) float32
+        NaN where the scan has no data.
+    """
+    parts = []
+    for ch in channels:
+        if ch == "texture":
+            if texture is None:
+                raise ValueError("flow channel 'texture' needs a texture")
+            t = texture[:, :, :3]
+            lum = t[:, :, 0] * 0.299 + t[:, :, 1] * 0.587 + t[:, :, 2] * 0.114 if t.shape[2] == 3 else t[:, :, 0]
+            parts.append(lum)
+        elif ch == "normals":
+            if normals is None:
+                raise ValueError("flow channel 'normals' needs normals")
+            parts.extend([0.5 + 0.5 * normals[:, :, 0], 0.5 + 0.5 * normals[:, :, 1]])
+        else:
+            raise ValueError(f"unknown flow channel {ch!r} (use 'texture' or 'normals')")
+    return np.stack(parts, axis=2).astype(np.float32)
+
+
+def warp_with_map(image: np.ndarray, mask: np.ndarray, map_xy: np.ndarray):
+    """Warp a scan image (and its mask) onto the reference through ``map_xy``.
+
+    Returns
+    -------
+    warped : (H, W[, C]) float32 (NaN outside the mask)
+    warped_mask : (H, W) bool
+    """
+    return (warp_image(image, map_xy, mask=mask),
+            warp_mask(mask, map_xy))
+
+
+@dataclass(frozen=True)
+class FlowRound:
+    """Statistics of one groupwise flow round.
+
+    Attributes
+    ----------
+    round : int
+    mean_flow_px : float
+        Mean flow magnitude over scans and valid pixels (how much the maps moved).
+    residual : float
+        Mean absolute difference between the warped scans and the reference
+        before this round's flow.
+    """
+
+    round: int
+    mean_flow_px: float
+    residual: float
+
+
+def _resize_flow(flow: np.ndarray, size) -> np.ndarray:
+    h, w = size
+    sy, sx = h / flow.shape[0], w / flow.shape[1]
+    up = cv2.resize(flow, (w, h), interpolation=cv2.INTER_LINEAR)
+    up[:, :, 0] *= sx
+    up[:, :, 1] *= sy
+    return up
+
+
+def groupwise_flow(n_scans: int, load: Callable[[int], tuple], get_map: Callable[[int], np.ndarray],
+                   put_map: Callable[[int, np.ndarray], None], *, rounds: int = 3,
+                   min_coverage: float = 0.5, scale: float = 1.0, flow_kwargs: dict | None = None,
+                   progress: Callable | None = None) -> list:
+    """Groupwise optical-flow refinement of every scan's map.
+
+    Parameters
+    ----------
+    n_scans : int
+    load : callable ``i -> (feature (Hs, Ws, K) float32, mask (Hs, Ws) bool)``
+        The scan's flow feature image (see :func:`flow_feature`) and mask.
+    get_map, put_map : callables
+        Read / replace scan ``i``'s current map ``(H, W, 2) float32``.
+    rounds : int
+        Reference re-estimations (each costs one flow per scan).
+    min_coverage : float
+        Reference pixels valid in fewer than this fraction of scans are masked out.
+    scale : float
+        Estimate flow at this fraction of the reference resolution (then upsample).
+    flow_kwargs : dict, optional
+        Passed to :func:`mmbuild.flow.estimate_flow`.
+    progress : callable, optional
+        Wraps an iterable (e.g. a tqdm factory) for progress reporting.
+
+    Returns
+    -------
+    list of FlowRound
+    """
+    flow_kwargs = dict(flow_kwargs or {})
+    wrap = progress or (lambda it, **_: it)
+    history = []
+    for r in range(rounds):
+        # 1. the reference: masked mean of the currently warped scans (streamed)
+        acc = cnt = None
+        for i in wrap(range(n_scans), desc=f"flow {r + 1}/{rounds}: mean"):
+            feat, mask = load(i)
+            warped, wmask = warp_with_map(feat, mask, get_map(i))
+            if acc is None:
+                acc = np.zeros(warped.shape, np.float64)
+                cnt = np.zeros(wmask.shape, np.float64)
+            acc[wmask] += warped[wmask]
+            cnt += wmask
+        ref_mask = cnt >= max(1.0, min_coverage * n_scans)
+        ref = np.where(ref_mask[..., None], acc / np.maximum(cnt, 1)[..., None], 0).astype(np.float32)
+        # 2. every scan's flow against the reference
+        total_flow, total_res, n_px = 0.0, 0.0, 0
+        for i in wrap(range(n_scans), desc=f"flow {r + 1}/{rounds}: align"):
+            feat, mask = load(i)
+            m = get_map(i)
+            warped, wmask = warp_with_map(feat, mask, m)
+            both = wmask & ref_mask
+            if not both.any():
+                log.warning("scan %d does not overlap the reference; its map is unchanged", i)
+                continue
+            total_res += float(np.abs(warped[both] - ref[both]).mean()) * both.sum()
+            src = np.where(wmask[..., None], warped, 0)
+            if scale != 1.0:
+                h, w = ref.shape[:2]
+                sz = (max(8, int(round(w * scale))), max(8, int(round(h * scale))))
+                small = lambda a: cv2.resize(a, sz, interpolation=cv2.INTER_AREA)  # noqa: E731
+                smask = lambda a: cv2.resize(a.astype(np.uint8), sz, interpolation=cv2.INTER_NEAREST) > 0  # noqa: E731
+                flow = estimate_flow(small(ref), small(src.astype(np.float32)), mask=smask(both),
+                                     **flow_kwargs)
+                flow = _resize_flow(flow, ref.shape[:2])
+            else:
+                flow = estimate_flow(ref, src.astype(np.float32), mask=both, **flow_kwargs)
+            put_map(i, compose_maps(m, flow))
+            mag = np.linalg.norm(flow, axis=2)[both]
+            total_flow += float(mag.sum())
+            n_px += int(both.sum())
+        stats = FlowRound(r, total_flow / max(n_px, 1), total_res / max(n_px, 1))
+        log.info("flow round %d: mean flow %.3f px, residual %.4f", r, stats.mean_flow_px, stats.residual)
+        history.append(stats)
+    return history

@@ -1,0 +1,555 @@
+"""The whole build: scans -> UV images -> aligned maps -> registered meshes -> model -> files.
+
+:func:`build` runs every stage with a per-scan cache in ``OUT/cache`` (a re-run
+redoes only what changed), records scans that fail in ``OUT/failed.json`` and
+skips them, and streams scans through the alignment so only one scan's images
+are in memory at a time.
+
+Output folder::
+
+    OUT/build.toml                 the resolved configuration
+    OUT/model.h5                   statismo / Basel-Face-Model compatible HDF5
+    OUT/model.npz                  the same model as plain arrays
+    OUT/model_meshes/*.ply         mean and mean ± 3σ of the first components
+    OUT/correspondence/<stem>.ply  each scan registered to the template, scan frame
+    OUT/correspondence/registered.npz   all registered shapes (NaN = missing), colours, masks
+    OUT/template.npz               template faces, reference UV pixels, landmark ids
+    OUT/failed.json                scans that were skipped, with the reason
+    OUT/cache/<stem>/...           per-scan UV images, landmark pixels, alignment maps
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import logging
+import os
+import resource
+import shutil
+import tempfile
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from mmbuild.align import flow_feature, groupwise_flow, landmark_pixels, reference_landmarks, tps_map
+from mmbuild.mesh import InputError, MmbuildError, TexturedMesh
+from mmbuild.placement import place
+from mmbuild.resample import Template, grid_template, resample
+from mmbuild.tps import warp_mask
+from mmbuild.unwrap import UVLayout, auto_layout
+from mmbuild.uvmap import load_uv_images, save_uv_images, unwrap_scan
+
+__all__ = ["MESH_SUFFIXES", "BuildConfig", "BuildResult", "discover_scans", "reference_layout", "build"]
+
+log = logging.getLogger(__name__)
+
+MESH_SUFFIXES = (".obj", ".ply", ".glb", ".gltf", ".off")
+_CACHE_VERSION = "1"
+
+
+@dataclass(frozen=True)
+class BuildConfig:
+    """Every option of a build (the CLI reads them from ``--config build.toml`` and flags).
+
+    Attributes
+    ----------
+    projection : {"cylindrical", "spherical"}
+    size : int
+        UV image size in pixels (square).
+    tps_regularisation : float
+        TPS smoothing λ (0 = exact interpolation of the landmarks).
+    tps_stride : int
+        Coarse-grid step of the dense TPS evaluation (8: < 0.04 px max error).
+    flow : bool
+        Refine the TPS alignment with groupwise optical flow.
+    flow_rounds : int
+        Reference re-estimations of the groupwise flow.
+    flow_scale : float
+        Resolution of the flow relative to ``size``.
+    flow_method : str
+        :func:`mmbuild.flow.estimate_flow` method.
+    flow_channels : tuple of str
+        ``"texture"`` and/or ``"normals"``.
+    template_spacing : float
+        Template grid step in UV pixels.
+    template_coverage : float
+        A reference pixel joins the template region if at least this fraction
+        of the scans covers it.
+    gpa : {"similarity", "rigid", "none"}
+    variance_fraction : float
+        Variance kept by the PCA (ignored when ``n_components`` is set).
+    n_components : int or None
+    n_landmarks : int
+        Landmarks each scan must have (68 iBUG points).
+    """
+
+    projection: str = "cylindrical"
+    size: int = 1024
+    tps_regularisation: float = 0.0
+    tps_stride: int = 8
+    flow: bool = True
+    flow_rounds: int = 2
+    flow_scale: float = 1.0
+    flow_method: str = "dis"
+    flow_channels: tuple = ("texture",)
+    template_spacing: float = 4.0
+    template_coverage: float = 0.9
+    gpa: str = "similarity"
+    variance_fraction: float = 0.99
+    n_components: int | None = None
+    n_landmarks: int = 68
+
+    def __post_init__(self):
+        if self.projection not in ("cylindrical", "spherical"):
+            raise InputError("projection", f"must be 'cylindrical' or 'spherical', got {self.projection!r}")
+        if not (32 <= int(self.size) <= 8192):
+            raise InputError("size", f"must be between 32 and 8192 pixels, got {self.size}")
+        if not 0 < self.template_coverage <= 1:
+            raise InputError("template_coverage", f"must be in (0, 1], got {self.template_coverage}")
+        if not 0 < self.flow_scale <= 1:
+            raise InputError("flow_scale", f"must be in (0, 1], got {self.flow_scale}")
+        if self.gpa not in ("similarity", "rigid", "none"):
+            raise InputError("gpa", f"must be 'similarity', 'rigid' or 'none', got {self.gpa!r}")
+        object.__setattr__(self, "flow_channels", tuple(self.flow_channels))
+
+    @classmethod
+    def from_dict(cls, d: dict, *, source="configuration") -> "BuildConfig":
+        """Build from a mapping (e.g. parsed TOML); unknown keys are an error naming ``source``."""
+        names = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(d) - names)
+        if unknown:
+            raise InputError(source, f"unknown option(s) {unknown}; known: {sorted(names)}")
+        return cls(**d)
+
+    def to_dict(self) -> dict:
+        d = dataclasses.asdict(self)
+        d["flow_channels"] = list(self.flow_channels)
+        return d
+
+    def unwrap_key(self) -> dict:
+        return {"projection": self.projection, "size": self.size, "v": _CACHE_VERSION}
+
+    def align_key(self) -> dict:
+        keys = ("tps_regularisation", "tps_stride", "flow", "flow_rounds", "flow_scale", "flow_method",
+                "flow_channels")
+        return {k: self.to_dict()[k] for k in keys}
+
+
+@dataclass(frozen=True, eq=False)
+class BuildResult:
+    """What :func:`build` made.
+
+    Attributes
+    ----------
+    model : mmbuild.model.Model
+    names : list of str
+        Scans in the model, in order.
+    shapes : (N, n, 3) float64
+        Registered vertices in each scan's **placed** frame (NaN = missing).
+    colors : (N, n, 3) float64 or None
+    present : (N, n) bool
+    template : Template
+    extras : dict[str, (N, n) float64]
+        Registered per-vertex attributes passed to :func:`build`.
+    failed : list of dict
+        ``{"scan", "stage", "error"}`` for every skipped scan.
+    timings : dict[str, float]
+        Seconds per stage.
+    flow_history : list
+        :class:`mmbuild.align.FlowRound` per round.
+    peak_memory_mb : float
+    recomputed : list of str
+        Scans whose UV images were (re)computed in this run.
+    """
+
+    model: object
+    names: list
+    shapes: np.ndarray
+    colors: np.ndarray | None
+    present: np.ndarray
+    template: Template
+    extras: dict
+    failed: list
+    timings: dict
+    flow_history: list
+    peak_memory_mb: float
+    recomputed: list = field(default_factory=list)
+
+
+def discover_scans(folder) -> list:
+    """Mesh files in a folder (not recursive), sorted by name.
+
+    Parameters
+    ----------
+    folder : path-like
+
+    Returns
+    -------
+    list of Path
+    """
+    folder = Path(folder)
+    if not folder.is_dir():
+        raise InputError(folder, "is not a folder")
+    scans = sorted(p for p in folder.iterdir() if p.is_file() and p.suffix.lower() in MESH_SUFFIXES)
+    if not scans:
+        raise InputError(folder, f"holds no mesh files ({', '.join(MESH_SUFFIXES)})")
+    return scans
+
+
+def reference_layout(projection: str) -> UVLayout:
+    """The UV layout shared by every scan of a build: framed on the canonical 68 landmarks
+    placed as a scan would be (see :func:`mmbuild.unwrap.auto_layout`)."""
+    from mmbuild.landmarks import canonical_68
+
+    lm = canonical_68()
+    dummy = TexturedMesh(lm, np.array([[0, 1, 2]], dtype=np.int64), landmarks=lm)
+    placed = place(dummy, projection=projection).apply(lm)
+    return auto_layout(placed, projection, landmarks=placed, margin=0.2, forehead=0.5)
+
+
+# --------------------------------------------------------------------------------------
+# cache helpers
+# --------------------------------------------------------------------------------------
+
+def _hash_json(obj) -> str:
+    return hashlib.sha256(json.dumps(obj, sort_keys=True, default=str).encode()).hexdigest()[:20]
+
+
+def _source_key(src) -> str:
+    h = hashlib.sha256()
+    if isinstance(src, TexturedMesh):
+        for a in (src.vertices, src.faces, src.uv, src.faces_uv, src.texture, src.vertex_colors, src.landmarks):
+            h.update(b"-" if a is None else np.ascontiguousarray(a).tobytes())
+        return h.hexdigest()[:20]
+    path = Path(src)
+    stem = path.name[: -len(path.suffix)] if path.suffix else path.name
+    for p in sorted(path.parent.iterdir()):
+        if p.is_file() and (p.name == path.name or p.name.startswith(stem + ".")):
+            h.update(p.name.encode())
+            with open(p, "rb") as fh:
+                for chunk in iter(lambda: fh.read(1 << 20), b""):
+                    h.update(chunk)
+    return h.hexdigest()[:20]
+
+
+def _atomic_save_npy(path: Path, array: np.ndarray) -> None:
+    fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp.npy", dir=path.parent)
+    os.close(fd)
+    try:
+        np.save(tmp, array)
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def _atomic_text(path: Path, text: str) -> None:
+    fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "w") as fh:
+            fh.write(text)
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def _toml(d: dict) -> str:
+    def val(v):
+        if isinstance(v, bool):
+            return "true" if v else "false"
+        if isinstance(v, (int, float)):
+            return repr(v)
+        if isinstance(v, (list, tuple)):
+            return "[" + ", ".join(val(x) for x in v) + "]"
+        return json.dumps(str(v))
+    lines = ["# mmbuild build configuration (resolved)"]
+    for k, v in d.items():
+        lines.append(f"# {k} = (not set)" if v is None else f"{k} = {val(v)}")
+    return "\n".join(lines) + "\n"
+
+
+def _scan_name(src, index: int) -> str:
+    if isinstance(src, TexturedMesh):
+        return src.name if src.name and src.name != "mesh" else f"scan_{index:04d}"
+    p = Path(src)
+    return p.name[: -len(p.suffix)] if p.suffix else p.name
+
+
+def _progress(enabled: bool):
+    if not enabled:
+        return lambda it, **kw: it
+    from tqdm import tqdm
+
+    return lambda it, **kw: tqdm(it, dynamic_ncols=True, unit="scan", **kw)
+
+
+# --------------------------------------------------------------------------------------
+# the build
+# --------------------------------------------------------------------------------------
+
+def build(scans, out, config: BuildConfig | None = None, *, attributes=None, progress: bool = False,
+          rasteriser=None) -> BuildResult:
+    """Build a morphable model from landmarked textured scans.
+
+    Parameters
+    ----------
+    scans : list of path-like or TexturedMesh
+        Mesh files (landmarks found by the sidecar convention of
+        :func:`mmbuild.io.find_landmarks`) or meshes with ``landmarks``.
+    out : path-like
+        Output folder (see the module docstring); created if missing.
+    config : BuildConfig, optional
+    attributes : list of dict[str, (n_i,) array], optional
+        Per-scan vertex attributes to carry through the registration (e.g.
+        ground-truth coordinates of synthetic scans); one dict per scan.
+    progress : bool
+        Show a progress bar per stage.
+    rasteriser : mmbuild.rasterise.UVRasteriser, optional
+
+    Returns
+    -------
+    BuildResult
+    """
+    from mmbuild.export import save_component_meshes, save_npz, save_statismo
+    from mmbuild.io import load_mesh, save_mesh_ply
+    from mmbuild.model import build_model
+    from mmbuild.rasterise import UVRasteriser
+
+    cfg = config or BuildConfig()
+    out = Path(out)
+    (out / "cache").mkdir(parents=True, exist_ok=True)
+    bar = _progress(progress)
+    timings = {}
+    failed = []
+    scans = list(scans)
+    if attributes is not None and len(attributes) != len(scans):
+        raise InputError("attributes", f"needs one dict per scan ({len(scans)}), got {len(attributes)}")
+    names = [_scan_name(s, i) for i, s in enumerate(scans)]
+    if len(set(names)) != len(names):
+        dup = sorted({n for n in names if names.count(n) > 1})
+        raise InputError("scans", f"scan names must be unique, repeated: {dup}")
+    _atomic_text(out / "build.toml", _toml(cfg.to_dict()))
+    layout = reference_layout(cfg.projection)
+    size = (cfg.size, cfg.size)
+
+    # ---- stage 1: unwrap (cached per scan) --------------------------------------------
+    t0 = time.perf_counter()
+    ok_idx, keys, lm_px, recomputed = [], [], [], []
+    own = rasteriser is None and any(True for _ in scans)
+    rast = None
+    try:
+        for i in bar(range(len(scans)), desc="unwrap"):
+            src, name = scans[i], names[i]
+            folder = out / "cache" / name
+            try:
+                key = _hash_json({"src": _source_key(src), "cfg": cfg.unwrap_key(),
+                                  "attrs": sorted((attributes[i] if attributes else {}).keys())})
+                key_file = folder / "unwrap.key"
+                if not (key_file.exists() and key_file.read_text() == key and (folder / "uv.json").exists()
+                        and (folder / "landmarks_px.npy").exists()):
+                    mesh = src if isinstance(src, TexturedMesh) else load_mesh(src)
+                    if mesh.landmarks is None:
+                        raise InputError(mesh.source, "has no landmarks (give a sidecar landmark file, "
+                                                      "see mmbuild.io.find_landmarks)")
+                    if mesh.landmarks.shape[0] != cfg.n_landmarks:
+                        raise InputError(mesh.source, f"has {mesh.landmarks.shape[0]} landmarks, "
+                                                      f"the build needs {cfg.n_landmarks}")
+                    if rast is None:
+                        rast = rasteriser or UVRasteriser()
+                    attrs = attributes[i] if attributes else None
+                    images = unwrap_scan(mesh.replace(name="uv"), projection=cfg.projection, size=size,
+                                         layout=layout, attributes=attrs, rasteriser=rast)
+                    if images.texture is None:
+                        raise InputError(mesh.source, "has neither a texture nor vertex colours")
+                    if folder.exists():
+                        shutil.rmtree(folder)
+                    folder.mkdir(parents=True)
+                    save_uv_images(folder, images)
+                    px = landmark_pixels(images.placement.apply(mesh.landmarks), layout, size)
+                    _atomic_save_npy(folder / "landmarks_px.npy", px)
+                    _atomic_text(key_file, key)
+                    recomputed.append(name)
+                px = np.load(folder / "landmarks_px.npy", allow_pickle=False)
+                ok_idx.append(i)
+                keys.append(key)
+                lm_px.append(px)
+            except (MmbuildError, ValueError, OSError) as exc:
+                log.error("skipping %s: %s", name, exc)
+                failed.append({"scan": str(src.source if isinstance(src, TexturedMesh) else src),
+                               "stage": "unwrap", "error": str(exc)})
+    finally:
+        if own and rast is not None and rasteriser is None:
+            rast.release()
+    timings["unwrap"] = time.perf_counter() - t0
+    if len(ok_idx) < 2:
+        _write_failed(out, failed)
+        raise MmbuildError(f"only {len(ok_idx)} scan(s) could be unwrapped; a model needs at least 2 "
+                           f"(see {out / 'failed.json'})")
+
+    good = [names[i] for i in ok_idx]
+    lm_px = np.stack(lm_px)
+    ref_lm = reference_landmarks(lm_px)
+    n = len(good)
+
+    # ---- stage 2: alignment (TPS + groupwise flow), cached for the whole group ---------
+    t0 = time.perf_counter()
+    group = _hash_json({"keys": keys, "cfg": cfg.align_key()})
+    map_file = lambda name: out / "cache" / name / f"map-{group}.npy"  # noqa: E731
+    uv_cache = {}
+
+    def uv(j):
+        name = good[j]
+        if name not in uv_cache:
+            uv_cache.clear()  # one scan in memory at a time
+            uv_cache[name] = load_uv_images(out / "cache" / name / "uv.json")
+        return uv_cache[name]
+
+    history = []
+    if not all(map_file(nm).exists() for nm in good):
+        work = {}
+        for j in bar(range(n), desc="tps"):
+            m = tps_map(lm_px[j], ref_lm, size, regularisation=cfg.tps_regularisation, stride=cfg.tps_stride)
+            work[j] = out / "cache" / good[j] / "map-work.npy"
+            _atomic_save_npy(work[j], m)
+        if cfg.flow and cfg.flow_rounds > 0:
+            def load(j):
+                im = uv(j)
+                return flow_feature(im.texture, im.normals, channels=cfg.flow_channels), im.mask
+
+            history = groupwise_flow(n, load, lambda j: np.load(work[j], allow_pickle=False),
+                                     lambda j, m: _atomic_save_npy(work[j], m), rounds=cfg.flow_rounds,
+                                     scale=cfg.flow_scale, flow_kwargs={"method": cfg.flow_method},
+                                     progress=bar)
+        for j in range(n):
+            for old in (out / "cache" / good[j]).glob("map-*.npy"):
+                if old != work[j]:
+                    old.unlink()
+            os.replace(work[j], map_file(good[j]))
+    timings["align"] = time.perf_counter() - t0
+
+    # ---- stage 3: template over the reference face region ------------------------------
+    t0 = time.perf_counter()
+    coverage = np.zeros(size, np.float64)
+    for j in bar(range(n), desc="template"):
+        coverage += warp_mask(uv(j).mask, np.load(map_file(good[j]), allow_pickle=False))
+    region = _face_region(coverage >= cfg.template_coverage * n, ref_lm)
+    template = grid_template(region, spacing=cfg.template_spacing, landmarks=ref_lm)
+    timings["template"] = time.perf_counter() - t0
+
+    # ---- stage 4: resampling ------------------------------------------------------------
+    t0 = time.perf_counter()
+    nv = template.n_vertices
+    shapes = np.full((n, nv, 3), np.nan)
+    colors = np.full((n, nv, 3), np.nan)
+    present = np.zeros((n, nv), bool)
+    extra_names = sorted(attributes[ok_idx[0]].keys()) if attributes else []
+    extras = {k: np.full((n, nv), np.nan) for k in extra_names}
+    placements = []
+    for j in bar(range(n), desc="resample"):
+        im = uv(j)
+        imgs = {"shape": im.shape, "texture": im.texture[:, :, :3]}
+        for k in extra_names:
+            imgs[k] = im.extras[k]
+        vals, pres, _ = resample(np.load(map_file(good[j]), allow_pickle=False), template, imgs, mask=im.mask)
+        shapes[j], colors[j], present[j] = vals["shape"], vals["texture"], pres
+        for k in extra_names:
+            extras[k][j] = vals[k][:, 0] if vals[k].ndim == 2 else vals[k]
+        placements.append(im.placement)
+    uv_cache.clear()
+    timings["resample"] = time.perf_counter() - t0
+
+    # ---- stage 5: model + export --------------------------------------------------------
+    t0 = time.perf_counter()
+    keep = present.mean(axis=0) > 0  # template vertices seen by no scan cannot be modelled
+    if not keep.all():
+        log.warning("%d template vertices are missing in every scan", int((~keep).sum()))
+    model = build_model(shapes, colors, template.faces, mask=present, gpa=cfg.gpa,
+                        variance_fraction=cfg.variance_fraction, n_components=cfg.n_components,
+                        landmark_indices=template.landmark_indices)
+    save_statismo(out / "model.h5", model, metadata={"builder": "mmbuild", "config": json.dumps(cfg.to_dict()),
+                                                     "scans": json.dumps(good)})
+    save_npz(out / "model.npz", model)
+    save_component_meshes(out / "model_meshes", model)
+    corr = out / "correspondence"
+    corr.mkdir(exist_ok=True)
+    for j in range(n):
+        v = shapes[j].copy()
+        miss = ~present[j]
+        if miss.any():
+            v[miss] = _complete(model, shapes[j], present[j])[miss]
+        save_mesh_ply(corr / f"{good[j]}.ply", placements[j].invert(v), template.faces,
+                      colors=np.nan_to_num(np.where(miss[:, None], model.mean_color, colors[j])))
+    reg = {"names": np.array(good), "shapes_scan_frame": np.stack([placements[j].invert(shapes[j]) for j in range(n)]),
+           "colors": colors, "present": present, "faces": template.faces}
+    _atomic_npz(corr / "registered.npz", reg)
+    _atomic_npz(out / "template.npz", {"pixels": template.pixels, "faces": template.faces,
+                                       "landmark_indices": template.landmark_indices
+                                       if template.landmark_indices is not None else np.zeros(0, np.int64),
+                                       "size": np.array(template.size), "layout": np.array(json.dumps(layout.to_dict()))})
+    timings["model+export"] = time.perf_counter() - t0
+    _write_failed(out, failed)
+    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+    log.info("built a model from %d scans (%d failed): %s", n, len(failed),
+             ", ".join(f"{k} {v:.1f}s" for k, v in timings.items()))
+    return BuildResult(model=model, names=good, shapes=shapes, colors=colors, present=present,
+                       template=template, extras=extras, failed=failed, timings=timings,
+                       flow_history=history, peak_memory_mb=peak, recomputed=recomputed)
+
+
+def _face_region(covered: np.ndarray, ref_lm: np.ndarray) -> np.ndarray:
+    """Reference pixels covered by enough scans, inside the landmark hull extended up over
+    the forehead; the largest connected piece."""
+    from scipy import ndimage
+    from scipy.spatial import ConvexHull
+    from skimage.draw import polygon
+
+    h, w = covered.shape
+    lm = np.asarray(ref_lm, dtype=np.float64)
+    height = lm[:, 1].max() - lm[:, 1].min()
+    brows = lm[17:27] if lm.shape[0] == 68 else lm[lm[:, 1] < np.percentile(lm[:, 1], 20)]
+    forehead = brows - [0.0, 0.45 * height]
+    pts = np.concatenate([lm, forehead])
+    c = pts.mean(0)
+    pts = c + 1.06 * (pts - c)
+    hull = ConvexHull(pts)
+    rr, cc = polygon(pts[hull.vertices, 1], pts[hull.vertices, 0], (h, w))
+    inside = np.zeros((h, w), bool)
+    inside[rr, cc] = True
+    region = covered & inside
+    lab, k = ndimage.label(region)
+    if k == 0:
+        raise MmbuildError("no reference pixel is covered by enough scans to form a template "
+                           "(lower template_coverage)")
+    sizes = np.bincount(lab.ravel())[1:]
+    region = lab == (np.argmax(sizes) + 1)
+    return ndimage.binary_fill_holes(region) & covered
+
+
+def _complete(model, shape: np.ndarray, present: np.ndarray) -> np.ndarray:
+    """Fill missing vertices with the model's reconstruction (placed frame)."""
+    proj = model.project(np.nan_to_num(shape), mask=present, align=True)
+    rec = model.instance(proj.alpha)[0]
+    return proj.to_model.inverse().apply(rec)
+
+
+def _atomic_npz(path: Path, arrays: dict) -> None:
+    fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp.npz", dir=path.parent)
+    os.close(fd)
+    try:
+        np.savez(tmp, **arrays)
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def _write_failed(out: Path, failed: list) -> None:
+    path = out / "failed.json"
+    if failed:
+        _atomic_text(path, json.dumps(failed, indent=2))
+    elif path.exists():
+        path.unlink()
