@@ -218,17 +218,19 @@ def groupwise_flow(n_scans: int, load: Callable[[int], tuple], get_map: Callable
                 log.warning("scan %d does not overlap the reference; its map is unchanged", i)
                 continue
             total_res += float(np.abs(warped[both] - ref[both]).mean()) * both.sum()
-            src = np.where(wmask[..., None], warped, 0)
             if scale != 1.0:
                 h, w = ref.shape[:2]
                 sz = (max(8, int(round(w * scale))), max(8, int(round(h * scale))))
-                small = lambda a: cv2.resize(a, sz, interpolation=cv2.INTER_AREA)  # noqa: E731
-                smask = lambda a: cv2.resize(a.astype(np.uint8), sz, interpolation=cv2.INTER_NEAREST) > 0  # noqa: E731
-                flow = estimate_flow(small(ref), small(src.astype(np.float32)), mask=smask(both),
-                                     **flow_kwargs)
+
+                def small(a, nearest=False):
+                    return cv2.resize(a, sz, interpolation=cv2.INTER_NEAREST if nearest else cv2.INTER_AREA)
+
+                flow = estimate_flow(small(ref), small(np.nan_to_num(warped)),
+                                     mask=small(ref_mask.astype(np.uint8), True) > 0,
+                                     source_mask=small(wmask.astype(np.uint8), True) > 0, **flow_kwargs)
                 flow = _resize_flow(flow, ref.shape[:2])
             else:
-                flow = estimate_flow(ref, src.astype(np.float32), mask=both, **flow_kwargs)
+                flow = estimate_flow(ref, warped, mask=ref_mask, source_mask=wmask, **flow_kwargs)
             put_map(i, compose_maps(m, flow))
             mag = np.linalg.norm(flow, axis=2)[both]
             total_flow += float(mag.sum())

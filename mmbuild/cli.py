@@ -35,7 +35,7 @@ def _write_failed(out: Path, failed: list) -> None:
 
 
 def unwrap_files(paths, out, *, projection="cylindrical", size=1024, orientation="auto",
-                 texture=None, quiet=False) -> tuple[list, list]:
+                 texture=None, flip_v=False, quiet=False) -> tuple[list, list]:
     """Unwrap scan files into ``out``; returns (written json paths, failures)."""
     from mmbuild.io import load_mesh
     from mmbuild.mesh import MmbuildError
@@ -48,7 +48,7 @@ def unwrap_files(paths, out, *, projection="cylindrical", size=1024, orientation
     with UVRasteriser() as rast:
         for p in _progress(paths, "unwrap", quiet=quiet):
             try:
-                mesh = load_mesh(p, texture=texture)
+                mesh = load_mesh(p, texture=texture, flip_v=flip_v)
                 images = unwrap_scan(mesh, projection=projection, size=size, orientation=orientation,
                                      rasteriser=rast)
                 files = save_uv_images(out, images)
@@ -64,7 +64,8 @@ def unwrap_files(paths, out, *, projection="cylindrical", size=1024, orientation
 
 def _cmd_unwrap(args) -> int:
     done, failed = unwrap_files(args.scans, args.output, projection=args.projection, size=args.size,
-                                orientation=args.orientation, texture=args.texture, quiet=args.quiet)
+                                orientation=args.orientation, texture=args.texture, flip_v=args.flip_v,
+                                quiet=args.quiet)
     print(f"unwrapped {len(done)} scan(s) into {args.output}" +
           (f"; {len(failed)} failed (see {Path(args.output) / 'failed.json'})" if failed else ""))
     return 0 if done or not failed else 1
@@ -120,6 +121,51 @@ def _cmd_demo(args) -> int:
     return 0 if not failed else 1
 
 
+def _build_config(args):
+    """Resolve the build configuration: defaults < TOML file < command-line flags."""
+    import tomllib
+
+    from mmbuild.mesh import InputError
+    from mmbuild.pipeline import BuildConfig
+
+    opts = {}
+    if args.config is not None:
+        try:
+            opts = tomllib.loads(Path(args.config).read_text())
+        except FileNotFoundError:
+            raise InputError(args.config, "configuration file not found") from None
+        except tomllib.TOMLDecodeError as exc:
+            raise InputError(args.config, f"is not valid TOML ({exc})") from None
+        opts = opts.get("build", opts)
+    for key in ("projection", "size", "flow_rounds", "template_spacing", "n_components", "variance_fraction"):
+        val = getattr(args, key, None)
+        if val is not None:
+            opts[key] = val
+    if args.no_flow:
+        opts["flow"] = False
+    return BuildConfig.from_dict(opts, source=args.config or "command line")
+
+
+def _report_build(res, out: Path) -> None:
+    m = res.model
+    print(f"model: {len(res.names)} scans, template {res.template.n_vertices} vertices / "
+          f"{len(res.template.faces)} faces, {m.shape_components.shape[0]} shape and "
+          f"{m.color_components.shape[0]} colour components -> {out / 'model.h5'}")
+    print("stages: " + ", ".join(f"{k} {v:.1f} s" for k, v in res.timings.items()) +
+          f"; peak memory {res.peak_memory_mb:.0f} MB")
+    if res.failed:
+        print(f"{len(res.failed)} scan(s) failed and were skipped: see {out / 'failed.json'}")
+
+
+def _cmd_build(args) -> int:
+    from mmbuild.pipeline import build, discover_scans
+
+    cfg = _build_config(args)
+    res = build(discover_scans(args.scans_dir), args.output, cfg, progress=not args.quiet)
+    _report_build(res, Path(args.output))
+    return 0
+
+
 def _cmd_bench(args) -> int:
     from mmbuild.bench import run_bench
 
@@ -145,6 +191,9 @@ def build_parser() -> argparse.ArgumentParser:
     u.add_argument("--orientation", choices=("auto", "procrustes", "keep", "pca"), default="auto",
                    help="auto: Procrustes onto the canonical 68 landmarks when present, else keep")
     u.add_argument("--texture", type=Path, default=None, help="texture image for scans without one")
+    u.add_argument("--flip-v", action="store_true",
+                   help="flip texture v (files whose UVs break their format's convention, e.g. "
+                        "the LeePerrySmith GLB)")
     u.set_defaults(func=_cmd_unwrap)
 
     s = sub.add_parser("synth", help="write built-in synthetic textured faces with landmarks")
@@ -163,6 +212,20 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--size", type=int, default=1024)
     d.add_argument("--seed", type=int, default=0)
     d.set_defaults(func=_cmd_demo)
+
+    bd = sub.add_parser("build", help="a folder of landmarked textured scans -> morphable model")
+    bd.add_argument("scans_dir", type=Path)
+    bd.add_argument("-o", "--output", type=Path, required=True)
+    bd.add_argument("--config", type=Path, default=None, help="TOML file with any BuildConfig option")
+    bd.add_argument("--projection", choices=("cylindrical", "spherical"), default=None)
+    bd.add_argument("--size", type=int, default=None, help="UV image size (default 1024)")
+    bd.add_argument("--flow-rounds", dest="flow_rounds", type=int, default=None)
+    bd.add_argument("--no-flow", action="store_true", help="TPS alignment only")
+    bd.add_argument("--template-spacing", dest="template_spacing", type=float, default=None,
+                    help="template grid step in UV pixels")
+    bd.add_argument("--n-components", dest="n_components", type=int, default=None)
+    bd.add_argument("--variance-fraction", dest="variance_fraction", type=float, default=None)
+    bd.set_defaults(func=_cmd_build)
 
     b = sub.add_parser("bench", help="print a timing table of the pipeline stages")
     b.add_argument("--quick", action="store_true", help="small sizes only (a smoke run)")

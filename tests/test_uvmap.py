@@ -79,7 +79,7 @@ def test_lee_perry_smith_centre_of_mass(gl_rasteriser):
     from mmbuild.uvmap import unwrap_scan
 
     mesh = load_mesh(require_data("lee-perry-smith", "LeePerrySmith.glb"),
-                     texture=require_data("lee-perry-smith", "Map-COL.jpg"))
+                     texture=require_data("lee-perry-smith", "Map-COL.jpg"), flip_v=True)
     assert mesh.landmarks is None
     size = 1024
     img = unwrap_scan(mesh, projection="cylindrical", size=size, rasteriser=gl_rasteriser)
@@ -94,13 +94,22 @@ def test_lee_perry_smith_centre_of_mass(gl_rasteriser):
 
     n = vertex_normals(placed, mesh.faces)
     radial = np.stack([np.sin(c[:, 0]), np.zeros(len(c)), np.cos(c[:, 0])], 1)
-    front = (np.abs(c[:, 0]) < 1.0) & ((n * radial).sum(1) > 0.7) & (placed[:, 1] > np.median(placed[:, 1]))
+    # vertices on a seam of the texture atlas have several texture coordinates: skip them
+    pairs = np.unique(np.stack([mesh.faces.ravel(), mesh.faces_uv.ravel()], 1), axis=0)
+    n_uv = np.bincount(pairs[:, 0], minlength=mesh.n_vertices)
+    front = ((np.abs(c[:, 0]) < 1.0) & ((n * radial).sum(1) > 0.7) & (placed[:, 1] > np.median(placed[:, 1]))
+             & (n_uv == 1))
     assert front.sum() > 200
     px = img.layout.uv_to_pixel(img.layout.to_uv(c[front]), (size, size))
     got, ok = bilinear(img.texture, px, mask=img.mask)
+    # skip vertices hidden under an outer surface where the projection folds
+    xyz, _ = bilinear(img.shape, px, mask=img.mask)
+    visible = np.linalg.norm(xyz - placed[front], axis=1) < 0.002 * np.ptp(placed, axis=0).max()
+    assert visible.mean() > 0.8
+    ok &= visible
     want = _surface_colour(mesh, mesh.vertices[front])
     diff = np.abs(got[ok] - want[ok])
-    assert ok.mean() > 0.95
+    assert ok.mean() > 0.8
     assert np.median(diff) < 0.02 and np.percentile(diff, 90) < 0.06
     _assert_upright_face(img, placed)
 
