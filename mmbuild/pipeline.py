@@ -368,7 +368,7 @@ def build(scans, out, config: BuildConfig | None = None, *, attributes=None, pro
                     if folder.exists():
                         shutil.rmtree(folder)
                     folder.mkdir(parents=True)
-                    save_uv_images(folder, images)
+                    save_uv_images(folder, images, compression="none", preview=False)
                     px = landmark_pixels(images.placement.apply(mesh.landmarks), layout, size)
                     _atomic_save_npy(folder / "landmarks_px.npy", px)
                     _atomic_text(key_file, key)

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import logging
 from dataclasses import dataclass
+from functools import cached_property
 from pathlib import Path
 
 import cv2
@@ -105,10 +106,17 @@ class Rasterisation:
     face_id: np.ndarray
     bary: np.ndarray
 
-    @property
+    @cached_property
     def mask(self) -> np.ndarray:
         """(H, W) bool: covered pixels."""
         return self.face_id >= 0
+
+    @cached_property
+    def covered(self):
+        """``(pixels (p,) flat indices, face ids (p,), barycentrics (p, 3) float32)`` of the
+        covered pixels, computed once and shared by every interpolation."""
+        pix = np.flatnonzero(self.mask.ravel())
+        return pix, self.face_id.ravel()[pix], self.bary.reshape(-1, 3)[pix]
 
     @property
     def size(self) -> tuple:
@@ -317,18 +325,18 @@ def interpolate(raster: Rasterisation, faces: np.ndarray, values: np.ndarray, *,
     if f.ndim != 2 or f.shape[1] != 3:
         raise ValueError(f"faces must have shape (m, 3), got {f.shape}")
     h, w = raster.size
-    out = np.full((h, w, vals.shape[1]), fill, dtype=np.float32)
-    hit = raster.mask
-    fid = raster.face_id[hit]
+    out = np.full((h * w, vals.shape[1]), fill, dtype=np.float32)
+    pix, fid, b = raster.covered
     if fid.size:
         if fid.max() >= f.shape[0]:
             raise ValueError(f"the rasterisation refers to face {int(fid.max())} but faces has {f.shape[0]} rows")
         corners = f[fid]  # (p, 3)
-        b = raster.bary[hit].astype(np.float64)
-        acc = np.zeros((fid.size, vals.shape[1]))
-        for k in range(3):
-            acc += b[:, k:k + 1] * vals[corners[:, k]]
-        out[hit] = acc
+        v32 = vals.astype(np.float32, copy=False) if vals.dtype != np.float64 else vals
+        acc = b[:, 0:1] * v32[corners[:, 0]]
+        acc += b[:, 1:2] * v32[corners[:, 1]]
+        acc += b[:, 2:3] * v32[corners[:, 2]]
+        out[pix] = acc
+    out = out.reshape(h, w, vals.shape[1])
     return out[:, :, 0] if one_d else out
 
 

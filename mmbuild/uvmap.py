@@ -184,7 +184,8 @@ def _atomic_json(path: Path, obj) -> None:
         raise
 
 
-def save_uv_images(folder, images: UVImages, *, half_texture: bool = True) -> dict:
+def save_uv_images(folder, images: UVImages, *, half_texture: bool = True,
+                   compression: str | None = "zip", preview: bool = True) -> dict:
     """Write a scan's UV images (see the module docstring for the files).
 
     Parameters
@@ -194,6 +195,10 @@ def save_uv_images(folder, images: UVImages, *, half_texture: bool = True) -> di
     images : UVImages
     half_texture : bool
         Store texture and normals as half floats (float32 otherwise).
+    compression : str or None
+        EXR compression (``"zip"`` default; ``"none"`` writes ~15x faster, for caches).
+    preview : bool
+        Also write the PNG preview.
 
     Returns
     -------
@@ -211,17 +216,20 @@ def save_uv_images(folder, images: UVImages, *, half_texture: bool = True) -> di
         files[kind] = folder / f"{name}.{kind}{suffix}"
         return files[kind]
 
-    write_image(out("shape", ".exr"), images.shape, channels=("X", "Y", "Z"))
-    write_image(out("normal", ".exr"), images.normals, half=half_texture, channels=("X", "Y", "Z"))
+    write_image(out("shape", ".exr"), images.shape, channels=("X", "Y", "Z"), compression=compression)
+    write_image(out("normal", ".exr"), images.normals, half=half_texture, channels=("X", "Y", "Z"),
+                compression=compression)
     if images.texture is not None:
         ch = {1: ("Y",), 3: ("R", "G", "B"), 4: ("R", "G", "B", "A")}.get(images.texture.shape[2])
-        write_image(out("texture", ".exr"), images.texture, half=half_texture, channels=ch)
+        write_image(out("texture", ".exr"), images.texture, half=half_texture, channels=ch,
+                    compression=compression)
     if images.extras:
         keys = sorted(images.extras)
         write_image(out("extra", ".exr"), np.stack([images.extras[k] for k in keys], axis=2),
-                    channels=tuple(keys))
+                    channels=tuple(keys), compression=compression)
     write_image(out("mask", ".png"), (images.mask * 255).astype(np.uint8))
-    write_image(out("preview", ".png"), preview_image(images))
+    if preview:
+        write_image(out("preview", ".png"), preview_image(images))
     meta = {
         "name": name,
         "size": list(images.size),
