@@ -464,9 +464,12 @@ def build(scans, out, config: BuildConfig | None = None, *, attributes=None, pro
 
     # ---- stage 5: model + export --------------------------------------------------------
     t0 = time.perf_counter()
-    keep = present.mean(axis=0) > 0  # template vertices seen by no scan cannot be modelled
+    keep = present.any(axis=0)  # template vertices seen by no scan cannot be modelled
     if not keep.all():
-        log.warning("%d template vertices are missing in every scan", int((~keep).sum()))
+        log.warning("dropping %d template vertices missing in every scan", int((~keep).sum()))
+        template, idx = template.subset(keep)
+        shapes, colors, present = shapes[:, idx], colors[:, idx], present[:, idx]
+        extras = {k: v[:, idx] for k, v in extras.items()}
     model = build_model(shapes, colors, template.faces, mask=present, gpa=cfg.gpa,
                         variance_fraction=cfg.variance_fraction, n_components=cfg.n_components,
                         landmark_indices=template.landmark_indices)

@@ -100,6 +100,29 @@ class Template:
     def n_vertices(self) -> int:
         return int(self.pixels.shape[0])
 
+    def subset(self, keep: np.ndarray) -> tuple["Template", np.ndarray]:
+        """Drop vertices (and the faces using them).
+
+        Parameters
+        ----------
+        keep : (n,) bool
+
+        Returns
+        -------
+        Template
+        index : (n_kept,) int64
+            Old vertex index of each kept vertex.
+        """
+        keep = np.asarray(keep, dtype=bool)
+        if keep.shape != (self.n_vertices,):
+            raise ValueError(f"keep must have shape ({self.n_vertices},), got {keep.shape}")
+        if self.landmark_indices is not None and not keep[self.landmark_indices].all():
+            raise ValueError("cannot drop template landmark vertices")
+        remap = np.cumsum(keep) - 1
+        faces = self.faces[keep[self.faces].all(axis=1)]
+        lm = None if self.landmark_indices is None else remap[self.landmark_indices]
+        return (Template(self.pixels[keep], remap[faces], lm, self.size), np.flatnonzero(keep))
+
 
 def _orient_ccw_uv(pixels: np.ndarray, faces: np.ndarray) -> np.ndarray:
     # pixel y grows downwards, v upwards: counter-clockwise in (u, v) is clockwise in (x, y)
