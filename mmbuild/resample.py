@@ -57,13 +57,12 @@ def bilinear(image: np.ndarray, xy: np.ndarray, *, mask: np.ndarray | None = Non
     elif mask.shape != (h, w):
         raise ValueError(f"mask must have shape {(h, w)}, got {mask.shape}")
     x, y = xy[:, 0], xy[:, 1]
-    finite = np.isfinite(x) & np.isfinite(y)
-    x0 = np.floor(np.where(finite, x, -10)).astype(np.int64)
-    y0 = np.floor(np.where(finite, y, -10)).astype(np.int64)
-    # allow exact samples on the last row/column
-    x0 = np.where(x0 == w - 1, w - 2, x0) if w > 1 else x0
-    y0 = np.where(y0 == h - 1, h - 2, y0) if h > 1 else y0
-    inside = finite & (x0 >= 0) & (y0 >= 0) & (x0 + 1 < w) & (y0 + 1 < h)
+    inside = np.isfinite(x) & np.isfinite(y) & (x >= 0) & (y >= 0) & (x <= w - 1) & (y <= h - 1)
+    if w < 2 or h < 2:
+        raise ValueError(f"image must be at least 2x2 pixels for bilinear sampling, got {(h, w)}")
+    # the last row / column is reached with weight 1 from the cell before it
+    x0 = np.clip(np.floor(np.where(inside, x, 0)), 0, w - 2).astype(np.int64)
+    y0 = np.clip(np.floor(np.where(inside, y, 0)), 0, h - 2).astype(np.int64)
     xi, yi = np.where(inside, x0, 0), np.where(inside, y0, 0)
     valid = inside & mask[yi, xi] & mask[yi, xi + 1] & mask[yi + 1, xi] & mask[yi + 1, xi + 1]
     fx = (x - xi)[:, None]
