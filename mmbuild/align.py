@@ -90,16 +90,20 @@ def tps_map(scan_pixels: np.ndarray, ref_pixels: np.ndarray, size, *, regularisa
 
 
 def flow_feature(texture: np.ndarray | None, normals: np.ndarray | None, *,
-                 channels=("texture",)) -> np.ndarray:
+                 channels=("texture",), curvature: np.ndarray | None = None) -> np.ndarray:
     """The image optical flow is estimated on.
 
     Parameters
     ----------
     texture : (H, W, C) float32 or None
     normals : (H, W, 3) float32 or None
-    channels : tuple of {"texture", "normals"}
-        ``"texture"``: luminance; ``"normals"``: the normal's x and y components
-        (shape detail where texture has none).
+    channels : tuple of {"texture", "normals", "curvature"}
+        ``"texture"``: luminance; ``"normals"``: the normal's x and y components;
+        ``"curvature"``: ``tanh(15 mm · H)`` of the mean curvature ``H`` — shape
+        detail where texture has none, and unlike normals invariant to the
+        residual head rotation between scans.
+    curvature : (H, W) float32, optional
+        Mean curvature image (1/mm), needed for ``"curvature"``.
 
     Returns
     -------
@@ -118,8 +122,12 @@ def flow_feature(texture: np.ndarray | None, normals: np.ndarray | None, *,
             if normals is None:
                 raise ValueError("flow channel 'normals' needs normals")
             parts.extend([0.5 + 0.5 * normals[:, :, 0], 0.5 + 0.5 * normals[:, :, 1]])
+        elif ch == "curvature":
+            if curvature is None:
+                raise ValueError("flow channel 'curvature' needs a mean-curvature image")
+            parts.append(0.5 + 0.5 * np.tanh(15.0 * curvature))
         else:
-            raise ValueError(f"unknown flow channel {ch!r} (use 'texture' or 'normals')")
+            raise ValueError(f"unknown flow channel {ch!r} (use 'texture', 'normals' or 'curvature')")
     return np.stack(parts, axis=2).astype(np.float32)
 
 

@@ -73,6 +73,13 @@ class BuildConfig:
         :func:`mmbuild.flow.estimate_flow` method.
     flow_channels : tuple of str
         ``"texture"`` and/or ``"normals"``.
+    flow_max : float
+        Longest flow per round, as a fraction of ``size`` (after the landmark TPS the
+        residual misalignment is small; longer flow is treated as an outlier).
+    flow_smooth : float
+        Sigma of the confidence-weighted Gaussian smoothing of the flow, as a fraction of
+        ``size`` (scans of different people share structure, not skin detail: the flow
+        must be smooth).
     template_spacing : float
         Template grid step in UV pixels.
     template_coverage : float
@@ -91,10 +98,12 @@ class BuildConfig:
     tps_regularisation: float = 0.0
     tps_stride: int = 8
     flow: bool = True
-    flow_rounds: int = 2
-    flow_scale: float = 1.0
+    flow_rounds: int = 3
+    flow_scale: float = 0.25
     flow_method: str = "dis"
-    flow_channels: tuple = ("texture",)
+    flow_channels: tuple = ("curvature",)
+    flow_max: float = 0.012
+    flow_smooth: float = 0.02
     template_spacing: float = 4.0
     template_coverage: float = 0.9
     gpa: str = "similarity"
@@ -134,7 +143,7 @@ class BuildConfig:
 
     def align_key(self) -> dict:
         keys = ("tps_regularisation", "tps_stride", "flow", "flow_rounds", "flow_scale", "flow_method",
-                "flow_channels")
+                "flow_channels", "flow_max", "flow_smooth")
         return {k: self.to_dict()[k] for k in keys}
 
 
@@ -347,7 +356,8 @@ def build(scans, out, config: BuildConfig | None = None, *, attributes=None, pro
             folder = out / "cache" / name
             try:
                 key = _hash_json({"src": _source_key(src), "cfg": cfg.unwrap_key(),
-                                  "attrs": sorted((attributes[i] if attributes else {}).keys())})
+                                  "attrs": sorted((attributes[i] if attributes else {}).keys()),
+                                  "curv": "curvature" in cfg.flow_channels})
                 key_file = folder / "unwrap.key"
                 if not (key_file.exists() and key_file.read_text() == key and (folder / "uv.json").exists()
                         and (folder / "landmarks_px.npy").exists()):
@@ -360,7 +370,11 @@ def build(scans, out, config: BuildConfig | None = None, *, attributes=None, pro
                                                       f"the build needs {cfg.n_landmarks}")
                     if rast is None:
                         rast = rasteriser or UVRasteriser()
-                    attrs = attributes[i] if attributes else None
+                    attrs = dict(attributes[i]) if attributes else {}
+                    if "curvature" in cfg.flow_channels:
+                        from mmbuild.functions import curvatures
+
+                        attrs["_mean_curvature"] = curvatures(mesh.vertices, mesh.faces).mean
                     images = unwrap_scan(mesh.replace(name="uv"), projection=cfg.projection, size=size,
                                          layout=layout, attributes=attrs, rasteriser=rast)
                     if images.texture is None:
@@ -418,11 +432,14 @@ def build(scans, out, config: BuildConfig | None = None, *, attributes=None, pro
         if cfg.flow and cfg.flow_rounds > 0:
             def load(j):
                 im = uv(j)
-                return flow_feature(im.texture, im.normals, channels=cfg.flow_channels), im.mask
+                return flow_feature(im.texture, im.normals, channels=cfg.flow_channels,
+                                    curvature=im.extras.get("_mean_curvature")), im.mask
 
             history = groupwise_flow(n, load, lambda j: np.load(work[j], allow_pickle=False),
                                      lambda j, m: _atomic_save_npy(work[j], m), rounds=cfg.flow_rounds,
-                                     scale=cfg.flow_scale, flow_kwargs={"method": cfg.flow_method},
+                                     scale=cfg.flow_scale, flow_kwargs={"method": cfg.flow_method,
+                                                  "max_flow_px": cfg.flow_max * cfg.size * cfg.flow_scale,
+                                                  "smooth": cfg.flow_smooth * cfg.size * cfg.flow_scale},
                                      progress=bar)
         for j in range(n):
             for old in (out / "cache" / good[j]).glob("map-*.npy"):

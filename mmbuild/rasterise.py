@@ -161,8 +161,9 @@ class UVRasteriser:
     def __init__(self, ctx=None):
         self._own_ctx = ctx is None
         self.ctx = create_context() if ctx is None else ctx
-        self.program = self.ctx.program(vertex_shader=load_shader("uv_raster.vert"),
-                                        fragment_shader=load_shader("uv_raster.frag"))
+        with self.ctx:
+            self.program = self.ctx.program(vertex_shader=load_shader("uv_raster.vert"),
+                                            fragment_shader=load_shader("uv_raster.frag"))
         self._fbo = None
         self._fbo_size = None
 
@@ -174,11 +175,14 @@ class UVRasteriser:
 
     def release(self) -> None:
         """Free the GL objects (and the context if this rasteriser created it)."""
-        self._free_fbo()
-        if self.program is not None:
-            self.program.release()
-            self.program = None
-        if self._own_ctx and self.ctx is not None:
+        if self.ctx is None:
+            return
+        with self.ctx:
+            self._free_fbo()
+            if self.program is not None:
+                self.program.release()
+                self.program = None
+        if self._own_ctx:
             self.ctx.release()
         self.ctx = None
 
@@ -229,21 +233,24 @@ class UVRasteriser:
 
         import moderngl
 
-        fbo = self._framebuffer((h, w))
-        fbo.use()
-        fbo.clear(0.0, 0.0, 0.0, 0.0, depth=1.0)
-        self.ctx.enable(moderngl.DEPTH_TEST)
-        self.ctx.disable(moderngl.CULL_FACE)
-        self.ctx.disable(moderngl.BLEND)
-        if vis.size:
-            vbo = self.ctx.buffer(data.tobytes())
-            vao = self.ctx.vertex_array(self.program, [(vbo, "3f", "in_position")])
-            try:
-                vao.render(moderngl.TRIANGLES, vertices=3 * vis.size)
-            finally:
-                vao.release()
-                vbo.release()
-        raw = np.frombuffer(fbo.read(components=4, dtype="f4"), dtype=np.float32).reshape(h, w, 4)
+        # make this context current: another context created (or released) since would
+        # otherwise receive these calls
+        with self.ctx:
+            fbo = self._framebuffer((h, w))
+            fbo.use()
+            fbo.clear(0.0, 0.0, 0.0, 0.0, depth=1.0)
+            self.ctx.enable(moderngl.DEPTH_TEST)
+            self.ctx.disable(moderngl.CULL_FACE)
+            self.ctx.disable(moderngl.BLEND)
+            if vis.size:
+                vbo = self.ctx.buffer(data.tobytes())
+                vao = self.ctx.vertex_array(self.program, [(vbo, "3f", "in_position")])
+                try:
+                    vao.render(moderngl.TRIANGLES, vertices=3 * vis.size)
+                finally:
+                    vao.release()
+                    vbo.release()
+            raw = np.frombuffer(fbo.read(components=4, dtype="f4"), dtype=np.float32).reshape(h, w, 4)
         raw = raw[::-1]  # GL row 0 is the bottom
         prim = np.rint(raw[:, :, 3]).astype(np.int64) - 1
         face_id = np.full((h, w), -1, dtype=np.int64)
@@ -375,8 +382,12 @@ def sample_texture(raster: Rasterisation, faces_uv: np.ndarray, uv: np.ndarray, 
     mx[bad] = -1e4
     my[bad] = -1e4
     chans = []
-    for c0 in range(0, c, 4):
-        part = np.ascontiguousarray(tex[:, :, c0:c0 + 4])
+    # OpenCV 5 remaps float32 with exact bilinear weights only for 1, 3 or 4 channels
+    bounds = [(c0, min(c0 + 4, c)) for c0 in range(0, c, 4)]
+    bounds = [(a, a + 1) if b - a == 2 else (a, b) for a, b in bounds] + \
+        [(a + 1, b) for a, b in bounds if b - a == 2]
+    for c0, c1 in sorted(bounds):
+        part = np.ascontiguousarray(tex[:, :, c0:c1])
         s = cv2.remap(part, mx, my, interpolation=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
         chans.append(s.reshape(s.shape[0], s.shape[1], -1))
     out = np.concatenate(chans, axis=2)

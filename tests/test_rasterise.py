@@ -128,3 +128,14 @@ def test_texture_is_resampled_through_a_scrambled_atlas(gl_rasteriser):
     want = colour(c[:, 0], c[:, 1])
     err = np.abs(got[r.mask] - want)
     assert np.percentile(err, 99) < 0.02
+
+
+def test_rasteriser_survives_other_contexts(gl_rasteriser):
+    """Creating and releasing another context must not redirect the rasteriser's GL calls."""
+    v, f, _, _ = cylinder(n_theta=12, n_y=5)
+    soup = unwrap(v, f, UVLayout("cylindrical", (-np.pi, np.pi), (-65, 65)))
+    before = gl_rasteriser.rasterise(soup, (48, 64))
+    other = create_context()
+    other.release()
+    after = gl_rasteriser.rasterise(soup, (48, 64))
+    assert np.array_equal(before.face_id, after.face_id) and before.mask.mean() > 0.5

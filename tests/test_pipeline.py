@@ -1,0 +1,162 @@
+"""End to end: synthetic faces with ground truth -> model, cache behaviour, bad scans, HDF5."""
+
+import json
+
+import h5py
+import numpy as np
+import pytest
+
+from mmbuild import synth
+from mmbuild.metrics import correspondence_spread
+from mmbuild.pipeline import BuildConfig, build, discover_scans
+
+
+def gt_error(res):
+    st = np.stack([res.extras["gt_s"], res.extras["gt_t"]], axis=-1)
+    ok = res.present & np.isfinite(st).all(-1)
+    pts = synth.evaluate(np.nan_to_num(st.reshape(-1, 2))).reshape(st.shape[:2] + (3,))
+    pts[~ok] = np.nan
+    return correspondence_spread(pts, ok)
+
+
+@pytest.fixture(scope="module")
+def database():
+    faces = synth.make_database(10, seed=11, n_vertices=12000, pose="random", atlas="shuffled")
+    scans = [f.mesh.replace(name=f"face_{i:02d}") for i, f in enumerate(faces)]
+    truth = [{"gt_s": f.st[:, 0], "gt_t": f.st[:, 1]} for f in faces]
+    return faces, scans, truth
+
+
+@pytest.fixture(scope="module")
+def builds(database, tmp_path_factory, gl_rasteriser):
+    _, scans, truth = database
+    out = {}
+    for flow in (False, True):
+        cfg = BuildConfig(size=512, template_spacing=2.0, flow=flow)
+        folder = tmp_path_factory.mktemp(f"flow{flow}")
+        out[flow] = (build(scans, folder, cfg, attributes=truth, rasteriser=gl_rasteriser), folder)
+    return out
+
+
+def test_correspondence_error_below_1mm_and_flow_helps(builds):
+    tps, flow = gt_error(builds[False][0]), gt_error(builds[True][0])
+    print(f"\ncorrespondence error, 10 synthetic faces: TPS mean {tps.mean:.3f} / p95 {tps.p95:.3f} mm; "
+          f"TPS+flow mean {flow.mean:.3f} / p95 {flow.p95:.3f} mm")
+    assert tps.mean < 1.2
+    assert flow.mean < 1.0
+    assert flow.mean < tps.mean
+
+
+def test_registered_meshes_lie_on_their_scans_in_the_scan_frame(builds, database):
+    from mmbuild.io import load_mesh
+    from mmbuild.mesh import closest_points
+
+    res, folder = builds[True]
+    _, scans, _ = database
+    for j in (0, 7):
+        reg = load_mesh(folder / "correspondence" / f"{scans[j].name}.ply", landmarks=False)
+        assert reg.n_vertices == res.template.n_vertices
+        assert np.array_equal(reg.faces, res.template.faces)
+        i = res.names.index(scans[j].name)
+        v = reg.vertices[res.present[i]]
+        c, _, _ = closest_points(scans[j].vertices, scans[j].faces, v)
+        d = np.linalg.norm(c - v, axis=1)
+        assert np.percentile(d, 99) < 0.1, np.percentile(d, 99)  # on the surface (mm)
+        # template landmarks land on the scan's landmarks
+        lm = reg.vertices[res.template.landmark_indices]
+        assert np.median(np.linalg.norm(lm - scans[j].landmarks, axis=1)) < 0.5
+
+
+def test_model_file_read_with_plain_h5py(builds):
+    res, folder = builds[True]
+    m = res.model
+    with h5py.File(folder / "model.h5", "r") as f:
+        mean = f["shape/model/mean"][()]
+        basis = f["shape/model/pcaBasis"][()]
+        assert mean.dtype == np.float32 and mean.shape == (3 * res.template.n_vertices,)
+        assert basis.shape == (3 * res.template.n_vertices, m.shape_components.shape[0])
+        assert np.allclose(basis.T @ basis, np.eye(basis.shape[1]), atol=1e-4)
+        assert f["shape/representer/cells"].shape == (3, len(res.template.faces))
+        for part in ("shape", "color"):
+            assert int(f[f"{part}/version/majorVersion"][()]) == 0
+            assert int(f[f"{part}/version/minorVersion"][()]) == 9
+            assert f"{part}/modelinfo" in f
+        assert f["catalog/MorphableModel.shape/modelPath"][()].decode().strip("/") == "shape"
+        assert np.allclose(mean.reshape(-1, 3), m.mean_shape, atol=1e-3)
+        assert "color" in f and f["color/model/mean"].shape == mean.shape
+    assert (folder / "model.npz").exists() and (folder / "model_meshes" / "mean.ply").exists()
+    cfg = (folder / "build.toml").read_text()
+    assert "template_spacing = 2.0" in cfg and "flow = true" in cfg
+
+
+def true_identity_basis(res, model):
+    """Columns: the synthetic identity directions at the template's anatomical points, plus the
+    similarity motions of the mean shape (removed by Procrustes)."""
+    st = np.stack([res.extras["gt_s"], res.extras["gt_t"]], axis=-1)
+    st_ref = np.nanmean(np.where(res.present[..., None], st, np.nan), axis=0)
+    base = synth.evaluate(st_ref)
+    cols = []
+    for k in range(synth.N_IDENTITY):
+        e = np.zeros(synth.N_IDENTITY)
+        e[k] = 1.0
+        cols.append((synth.evaluate(st_ref, identity=e) - base).ravel())
+    mu = model.mean_shape - model.mean_shape.mean(0)
+    for a in range(3):
+        t = np.zeros_like(mu)
+        t[:, a] = 1
+        cols.append(t.ravel())
+        w = np.zeros(3)
+        w[a] = 1
+        cols.append(np.cross(w, mu).ravel())
+    cols.append(mu.ravel())
+    return np.stack(cols, 1)
+
+
+def test_learned_shape_space_spans_the_identity_variation(builds):
+    """Principal angles between the learned shape subspace and the true identity subspace."""
+    from mmbuild.metrics import principal_angles
+
+    res, _ = builds[True]
+    m = res.model
+    k = m.shape_components.shape[0]
+    assert k >= 5 and np.all(np.diff(m.shape_variances) <= 1e-9)
+    learned = m.shape_components.reshape(k, -1).T
+    ang = np.degrees(principal_angles(learned, true_identity_basis(res, m)))
+    print(f"\nprincipal angles learned vs true identity subspace (deg): {np.round(ang, 1)}")
+    # the leading components lie in the true subspace
+    assert ang[0] < 12 and ang[:3].max() < 20 and np.median(ang) < 35
+
+
+def _write_scans(folder, n, seed):
+    from mmbuild.cli import write_synthetic
+
+    return write_synthetic(folder, n=n, n_vertices=6000, seed=seed, quiet=True)
+
+
+def test_rerun_resumes_and_bad_scans_are_skipped(tmp_path, gl_rasteriser):
+    scans_dir = tmp_path / "scans"
+    _write_scans(scans_dir, 4, seed=5)
+    (scans_dir / "broken.obj").write_text("v 0 0 0\nv 1 0 0\nf 1 2 9\n")
+    out = tmp_path / "out"
+    cfg = BuildConfig(size=256, template_spacing=2.0, flow_rounds=1)
+    first = build(discover_scans(scans_dir), out, cfg, rasteriser=gl_rasteriser)
+    assert sorted(first.recomputed) == [f"face_{i:03d}" for i in range(4)]
+    failed = json.loads((out / "failed.json").read_text())
+    assert len(failed) == 1 and failed[0]["scan"].endswith("broken.obj")
+    assert "broken.obj" in failed[0]["error"] and "vertex" in failed[0]["error"]
+    assert (out / "model.h5").exists()
+
+    maps = sorted((out / "cache").glob("*/map-*.npy"))
+    stamps = {p: p.stat().st_mtime_ns for p in maps}
+    second = build(discover_scans(scans_dir), out, cfg, rasteriser=gl_rasteriser)
+    assert second.recomputed == []
+    assert {p: p.stat().st_mtime_ns for p in maps} == stamps  # no alignment redone either
+    assert np.allclose(second.model.mean_shape, first.model.mean_shape)
+
+    import shutil
+
+    shutil.rmtree(out / "cache" / "face_002")
+    third = build(discover_scans(scans_dir), out, cfg, rasteriser=gl_rasteriser)
+    assert third.recomputed == ["face_002"]
+    assert np.allclose(third.model.mean_shape, first.model.mean_shape, atol=1e-5)
+    assert not list(out.rglob("*.tmp*"))
