@@ -2,7 +2,8 @@
 
     mmbuild unwrap SCAN... -o OUT [--projection cylindrical|spherical] [--size 1024]
     mmbuild synth -o OUT [-n 5] [--vertices 30000]   # write built-in synthetic scans
-    mmbuild demo -o OUT                              # synthetic scans -> UV images
+    mmbuild build SCANS_DIR -o OUT [--config build.toml]
+    mmbuild demo -o OUT                              # synthetic scans -> model
     mmbuild bench [--quick]                          # timing table of every stage
 """
 
@@ -105,20 +106,18 @@ def _cmd_synth(args) -> int:
 
 
 def _cmd_demo(args) -> int:
+    """Synthetic textured, landmarked scans on disk -> the whole build -> model files."""
+    from mmbuild.pipeline import BuildConfig, build, discover_scans
+
     out = Path(args.output)
     t0 = time.perf_counter()
-    scans = write_synthetic(out / "scans", n=args.n, n_vertices=args.vertices, seed=args.seed,
-                            quiet=args.quiet)
-    done, failed = unwrap_files(scans, out / "uv", size=args.size, quiet=args.quiet)
-    summary = []
-    for j in done:
-        meta = json.loads(Path(j).read_text())
-        summary.append((meta["name"], meta["coverage"], meta["fold_fraction"]))
-    print(f"demo: {len(scans)} synthetic scans -> {out / 'scans'}, UV images -> {out / 'uv'} "
+    write_synthetic(out / "scans", n=args.n, n_vertices=args.vertices, seed=args.seed, quiet=args.quiet)
+    cfg = BuildConfig(size=args.size, template_spacing=args.size / 256)
+    res = build(discover_scans(out / "scans"), out / "model", cfg, progress=not args.quiet)
+    print(f"demo: {args.n} synthetic scans in {out / 'scans'} -> model in {out / 'model'} "
           f"({time.perf_counter() - t0:.1f} s)")
-    for name, cov, fold in summary:
-        print(f"  {name}: {100 * cov:5.1f}% of the UV image covered, {100 * fold:.2f}% faces folded")
-    return 0 if not failed else 1
+    _report_build(res, out / "model")
+    return 0
 
 
 def _build_config(args):
@@ -207,9 +206,9 @@ def build_parser() -> argparse.ArgumentParser:
 
     d = sub.add_parser("demo", help="run the pipeline on built-in synthetic faces")
     d.add_argument("-o", "--output", type=Path, default=Path("demo_out"))
-    d.add_argument("-n", type=int, default=4)
-    d.add_argument("--vertices", type=int, default=30000)
-    d.add_argument("--size", type=int, default=1024)
+    d.add_argument("-n", type=int, default=10)
+    d.add_argument("--vertices", type=int, default=20000)
+    d.add_argument("--size", type=int, default=512)
     d.add_argument("--seed", type=int, default=0)
     d.set_defaults(func=_cmd_demo)
 

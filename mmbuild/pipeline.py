@@ -71,6 +71,8 @@ class BuildConfig:
         Resolution of the flow relative to ``size``.
     flow_method : str
         :func:`mmbuild.flow.estimate_flow` method.
+    flow_preset : str
+        DIS preset (``"medium"``, ``"fine"``, ...).
     flow_channels : tuple of str
         ``"texture"`` and/or ``"normals"``.
     flow_max : float
@@ -101,6 +103,7 @@ class BuildConfig:
     flow_rounds: int = 3
     flow_scale: float = 0.25
     flow_method: str = "dis"
+    flow_preset: str = "medium"
     flow_channels: tuple = ("curvature",)
     flow_max: float = 0.012
     flow_smooth: float = 0.02
@@ -143,7 +146,7 @@ class BuildConfig:
 
     def align_key(self) -> dict:
         keys = ("tps_regularisation", "tps_stride", "flow", "flow_rounds", "flow_scale", "flow_method",
-                "flow_channels", "flow_max", "flow_smooth")
+                "flow_preset", "flow_channels", "flow_max", "flow_smooth")
         return {k: self.to_dict()[k] for k in keys}
 
 
@@ -437,7 +440,7 @@ def build(scans, out, config: BuildConfig | None = None, *, attributes=None, pro
 
             history = groupwise_flow(n, load, lambda j: np.load(work[j], allow_pickle=False),
                                      lambda j, m: _atomic_save_npy(work[j], m), rounds=cfg.flow_rounds,
-                                     scale=cfg.flow_scale, flow_kwargs={"method": cfg.flow_method,
+                                     scale=cfg.flow_scale, flow_kwargs={"method": cfg.flow_method, "preset": cfg.flow_preset,
                                                   "max_flow_px": cfg.flow_max * cfg.size * cfg.flow_scale,
                                                   "smooth": cfg.flow_smooth * cfg.size * cfg.flow_scale},
                                      progress=bar)
