@@ -37,7 +37,71 @@ def _row(rows, stage, n, size, seconds, base):
     rows.append((stage, n, size, seconds, seconds / base))
 
 
-def run_bench(*, quick: bool = False, sizes=None, vertices=None, repeats: int | None = None) -> str:
+def _build_child(scans_dir, out, size, queue):
+    """Run one build in a fresh process and report its stage timings and peak memory."""
+    import resource
+
+    from mmbuild.pipeline import BuildConfig, build, discover_scans
+
+    t = time.perf_counter()
+    res = build(discover_scans(scans_dir), out, BuildConfig(size=size, template_spacing=size / 256))
+    queue.put({"total": time.perf_counter() - t, "timings": res.timings,
+               "peak_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0,
+               "n_vertices": res.template.n_vertices})
+
+
+def _alignment_rows(rows, base, size, repeats):
+    """Per-scan TPS, flow, warp and resampling on two synthetic faces' UV images."""
+    from mmbuild.align import flow_feature, landmark_pixels, tps_map, warp_with_map
+    from mmbuild.flow import compose_maps, estimate_flow
+    from mmbuild.functions import curvatures
+    from mmbuild.pipeline import BuildConfig, reference_layout
+    from mmbuild.resample import grid_template, resample
+    from mmbuild.synth import make_face
+    from mmbuild.uvmap import unwrap_scan
+
+    cfg = BuildConfig(size=size)
+    layout = reference_layout(cfg.projection)
+    ims, pxs = [], []
+    for seed in (21, 22):
+        f = make_face(identity=np.random.default_rng(seed).standard_normal(10), n_vertices=30000,
+                      pose="random", seed=seed, atlas="shuffled")
+        curv = curvatures(f.mesh.vertices, f.mesh.faces).mean
+        im = unwrap_scan(f.mesh, size=size, layout=layout, attributes={"_mean_curvature": curv})
+        ims.append(im)
+        pxs.append(landmark_pixels(im.placement.apply(f.mesh.landmarks), layout, (size, size)))
+    ref = pxs[0]
+    _row(rows, "TPS fit + dense map (68 points, stride 8)", 30000, size,
+         _median_time(lambda: tps_map(pxs[1], ref, (size, size)), repeats), base)
+    m = tps_map(pxs[1], ref, (size, size))
+    feats = [flow_feature(i.texture, i.normals, channels=cfg.flow_channels,
+                          curvature=i.extras["_mean_curvature"]) for i in ims]
+    w0, m0 = warp_with_map(feats[0], ims[0].mask, tps_map(pxs[0], ref, (size, size)))
+    w1, m1 = warp_with_map(feats[1], ims[1].mask, m)
+    _row(rows, "warp feature + mask through a map", 30000, size,
+         _median_time(lambda: warp_with_map(feats[1], ims[1].mask, m), repeats), base)
+    import cv2
+
+    fs = max(16, int(size * cfg.flow_scale))
+    small = lambda a: cv2.resize(np.nan_to_num(a), (fs, fs), interpolation=cv2.INTER_AREA)  # noqa: E731
+    smask = lambda a: cv2.resize(a.astype(np.uint8), (fs, fs), interpolation=cv2.INTER_NEAREST) > 0  # noqa: E731
+    kw = {"method": cfg.flow_method, "preset": cfg.flow_preset, "max_flow_px": cfg.flow_max * fs,
+          "smooth": cfg.flow_smooth * fs}
+    _row(rows, f"flow per scan per round (at {fs}x{fs})", 30000, size,
+         _median_time(lambda: estimate_flow(small(w0), small(w1), mask=smask(m0), source_mask=smask(m1), **kw),
+                      repeats), base)
+    flow = np.zeros((size, size, 2), np.float32)
+    _row(rows, "compose map with flow", 30000, size, _median_time(lambda: compose_maps(m, flow), repeats), base)
+    region = np.zeros((size, size), bool)
+    region[size // 5: 4 * size // 5, size // 5: 4 * size // 5] = True
+    tmpl = grid_template(region, spacing=size / 256)
+    imgs = {"shape": ims[1].shape, "texture": ims[1].texture}
+    _row(rows, f"resample {tmpl.n_vertices}-vertex template", 30000, size,
+         _median_time(lambda: resample(m, tmpl, imgs, mask=ims[1].mask), repeats), base)
+
+
+def run_bench(*, quick: bool = False, sizes=None, vertices=None, repeats: int | None = None,
+              builds=None) -> str:
     """Time load, place, unwrap, context creation, rasterise + read back,
     interpolation of all channels, EXR write and the whole per-scan unwrap.
 
@@ -50,6 +114,9 @@ def run_bench(*, quick: bool = False, sizes=None, vertices=None, repeats: int | 
     vertices : list of int, optional
         Scan sizes (default 50k and 200k).
     repeats : int, optional
+    builds : list of int, optional
+        Whole builds of this many synthetic 30k-vertex scans at 1024² (default 20 and 100),
+        each in a fresh process (for its peak memory).
 
     Returns
     -------
@@ -121,6 +188,38 @@ def run_bench(*, quick: bool = False, sizes=None, vertices=None, repeats: int | 
 
                 _row(rows, "whole unwrap of one scan (load..write)", n_real, size,
                      _median_time(whole, repeats), base)
+
+        for size in sizes:
+            _alignment_rows(rows, base, size, repeats)
+
+    builds = builds if builds is not None else ([3] if quick else [20, 100])
+    if builds:
+        import multiprocessing as mp
+
+        from mmbuild.cli import write_synthetic
+
+        with tempfile.TemporaryDirectory() as tmp:
+            tmp = Path(tmp)
+            bsize = 256 if quick else 1024
+            nv = 8000 if quick else 30000
+            write_synthetic(tmp / "scans", n=max(builds), n_vertices=nv, seed=7, quiet=True)
+            scans = sorted((tmp / "scans").glob("*.obj"))
+            ctx = mp.get_context("spawn")
+            for nb in builds:
+                sub = tmp / f"scans{nb}"
+                sub.mkdir()
+                for p in scans[:nb]:
+                    for f in p.parent.glob(p.stem + ".*"):
+                        (sub / f.name).symlink_to(f)
+                q = ctx.Queue()
+                proc = ctx.Process(target=_build_child, args=(sub, tmp / f"out{nb}", bsize, q))
+                proc.start()
+                r = q.get()
+                proc.join()
+                stages = ", ".join(f"{k} {v:.0f}s" for k, v in r["timings"].items())
+                _row(rows, f"whole build of {nb} scans ({stages}; peak {r['peak_mb']:.0f} MB)",
+                     nv, bsize, r["total"], base)
+                _row(rows, f"  per scan ({nb}-scan build)", nv, bsize, r["total"] / nb, base)
 
     lines = [f"baseline (np.sort of 2^20 float64): {base * 1e3:.1f} ms; medians of {repeats} run(s)", "",
              "| stage | vertices | size | seconds | × baseline |", "|---|---|---|---|---|"]

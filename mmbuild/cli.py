@@ -3,6 +3,7 @@
     mmbuild unwrap SCAN... -o OUT [--projection cylindrical|spherical] [--size 1024]
     mmbuild synth -o OUT [-n 5] [--vertices 30000]   # write built-in synthetic scans
     mmbuild build SCANS_DIR -o OUT [--config build.toml]
+    mmbuild fit MODEL_DIR SCAN... -o OUT              # fit a built model to new scans
     mmbuild demo -o OUT                              # synthetic scans -> model
     mmbuild bench [--quick]                          # timing table of every stage
 """
@@ -165,10 +166,46 @@ def _cmd_build(args) -> int:
     return 0
 
 
+def _cmd_fit(args) -> int:
+    """Fit a built model to new landmarked scans."""
+    import numpy as np
+
+    from mmbuild.export import load_statismo
+    from mmbuild.fit import fit_scan, load_reference
+    from mmbuild.io import load_mesh, save_mesh_ply
+    from mmbuild.mesh import MmbuildError
+    from mmbuild.rasterise import UVRasteriser
+    from mmbuild.uvmap import _atomic_json
+
+    model_dir = Path(args.model_dir)
+    model = load_statismo(model_dir / "model.h5")
+    ref = load_reference(model_dir)
+    out = Path(args.output)
+    out.mkdir(parents=True, exist_ok=True)
+    failed = []
+    with UVRasteriser() as rast:
+        for p in _progress(args.scans, "fit", quiet=args.quiet):
+            try:
+                res = fit_scan(model, ref, load_mesh(p, texture=args.texture), rasteriser=rast)
+            except (MmbuildError, ValueError, OSError) as exc:
+                log.error("skipping %s: %s", p, exc)
+                failed.append({"scan": str(p), "error": str(exc)})
+                continue
+            stem = Path(p).stem
+            cols = None if res.colors is None else np.clip(res.colors, 0, 1)
+            save_mesh_ply(out / f"{stem}.fit.ply", res.vertices, model.faces, colors=cols)
+            _atomic_json(out / f"{stem}.fit.json", {
+                "scan": str(p), "rms": res.rms, "coverage": float(res.present.mean()),
+                "alpha": res.alpha.tolist(), "beta": None if res.beta is None else res.beta.tolist()})
+            print(f"{p}: rms {res.rms:.3f}, {100 * res.present.mean():.1f}% of the template covered")
+    _write_failed(out, failed)
+    return 0 if len(failed) < len(args.scans) else 1
+
+
 def _cmd_bench(args) -> int:
     from mmbuild.bench import run_bench
 
-    print(run_bench(quick=args.quick, sizes=args.sizes, vertices=args.vertices))
+    print(run_bench(quick=args.quick, sizes=args.sizes, vertices=args.vertices, builds=args.builds))
     return 0
 
 
@@ -226,10 +263,19 @@ def build_parser() -> argparse.ArgumentParser:
     bd.add_argument("--variance-fraction", dest="variance_fraction", type=float, default=None)
     bd.set_defaults(func=_cmd_build)
 
+    ft = sub.add_parser("fit", help="fit a built model to new landmarked scans")
+    ft.add_argument("model_dir", type=Path, help="a build output folder (model.h5 + template.npz)")
+    ft.add_argument("scans", nargs="+", type=Path)
+    ft.add_argument("-o", "--output", type=Path, required=True)
+    ft.add_argument("--texture", type=Path, default=None)
+    ft.set_defaults(func=_cmd_fit)
+
     b = sub.add_parser("bench", help="print a timing table of the pipeline stages")
     b.add_argument("--quick", action="store_true", help="small sizes only (a smoke run)")
     b.add_argument("--sizes", type=int, nargs="+", default=None)
     b.add_argument("--vertices", type=int, nargs="+", default=None)
+    b.add_argument("--builds", type=int, nargs="*", default=None,
+                   help="whole builds of this many synthetic scans (default 20 100; none: skip)")
     b.set_defaults(func=_cmd_bench)
     return p
 

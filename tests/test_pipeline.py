@@ -160,3 +160,26 @@ def test_rerun_resumes_and_bad_scans_are_skipped(tmp_path, gl_rasteriser):
     assert third.recomputed == ["face_002"]
     assert np.allclose(third.model.mean_shape, first.model.mean_shape, atol=1e-5)
     assert not list(out.rglob("*.tmp*"))
+
+
+def test_fit_model_to_a_new_scan(builds, gl_rasteriser):
+    from mmbuild.fit import fit_scan, load_reference
+    from mmbuild.mesh import closest_points
+
+    res, folder = builds[True]
+    ref = load_reference(folder)
+    rng = np.random.default_rng(99)
+    new = synth.make_face(identity=rng.standard_normal(synth.N_IDENTITY), n_vertices=15000,
+                          pose="random", seed=99, atlas="shuffled").mesh
+    fit = fit_scan(res.model, ref, new, rasteriser=gl_rasteriser)
+    assert fit.present.mean() > 0.95
+    # the fitted instance lies close to the new scan's surface (in the scan's frame)
+    c, _, _ = closest_points(new.vertices, new.faces, fit.vertices[fit.present])
+    d = np.linalg.norm(c - fit.vertices[fit.present], axis=1)
+    print(f"\nfit to a held-out face: rms to registration {fit.rms:.2f} mm, "
+          f"median surface distance {np.median(d):.2f} mm")
+    assert fit.rms < 2.5 and np.median(d) < 1.5
+    # the mean face is fitted with small coefficients, a far face with larger ones
+    mean_fit = fit_scan(res.model, ref, synth.make_face(n_vertices=15000, pose="random", seed=5).mesh,
+                        rasteriser=gl_rasteriser)
+    assert np.linalg.norm(mean_fit.alpha) < np.linalg.norm(fit.alpha) + 1.0

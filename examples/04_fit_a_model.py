@@ -1,0 +1,45 @@
+"""04 — Fit a built morphable model to a new scan.
+
+Builds a small model from synthetic faces (or reuses the build folder given with --model), then
+fits it to a held-out face: the scan is registered like the training scans (placement, unwrap,
+landmark TPS, resampling) and projected onto the model's shape and colour components.
+
+    python examples/04_fit_a_model.py --out out/04
+"""
+
+import argparse
+from pathlib import Path
+
+import numpy as np
+
+from mmbuild import synth
+from mmbuild.fit import fit_scan, load_reference
+from mmbuild.mesh import closest_points
+from mmbuild.pipeline import BuildConfig, build
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--out", type=Path, default=Path("out/04"))
+    p.add_argument("--quick", action="store_true")
+    args = p.parse_args(argv)
+    n, size, nv = (4, 256, 8000) if args.quick else (12, 1024, 30000)
+
+    faces = synth.make_database(n, seed=3, n_vertices=nv, pose="random", atlas="shuffled")
+    res = build([f.mesh.replace(name=f"face_{i:02d}") for i, f in enumerate(faces)], args.out,
+                BuildConfig(size=size, template_spacing=size / 256))
+
+    rng = np.random.default_rng(1234)
+    scan = synth.make_face(identity=rng.standard_normal(synth.N_IDENTITY), n_vertices=nv,
+                           pose="random", seed=1234).mesh
+    fit = fit_scan(res.model, load_reference(args.out), scan)
+    c, _, _ = closest_points(scan.vertices, scan.faces, fit.vertices[fit.present])
+    d = np.linalg.norm(c - fit.vertices[fit.present], axis=1)
+    print(f"fitted {res.model.n_shape_components} shape components to a held-out face: "
+          f"alpha = {np.round(fit.alpha[:5], 2)}...")
+    print(f"distance of the fitted model to the scan surface: median {np.median(d):.2f} mm, "
+          f"95th percentile {np.percentile(d, 95):.2f} mm")
+
+
+if __name__ == "__main__":
+    main()
