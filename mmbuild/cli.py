@@ -137,7 +137,8 @@ def _build_config(args):
         except tomllib.TOMLDecodeError as exc:
             raise InputError(args.config, f"is not valid TOML ({exc})") from None
         opts = opts.get("build", opts)
-    for key in ("projection", "size", "flow_rounds", "template_spacing", "n_components", "variance_fraction"):
+    for key in ("projection", "size", "flow_rounds", "template_spacing", "n_components", "variance_fraction",
+                "template"):
         val = getattr(args, key, None)
         if val is not None:
             opts[key] = val
@@ -259,6 +260,8 @@ def build_parser() -> argparse.ArgumentParser:
     bd.add_argument("--no-flow", action="store_true", help="TPS alignment only")
     bd.add_argument("--template-spacing", dest="template_spacing", type=float, default=None,
                     help="template grid step in UV pixels")
+    bd.add_argument("--template", type=str, default=None,
+                    help="template mesh (with landmarks) whose topology the model takes")
     bd.add_argument("--n-components", dest="n_components", type=int, default=None)
     bd.add_argument("--variance-fraction", dest="variance_fraction", type=float, default=None)
     bd.set_defaults(func=_cmd_build)

@@ -87,6 +87,10 @@ class BuildConfig:
     template_coverage : float
         A reference pixel joins the template region if at least this fraction
         of the scans covers it.
+    template : str or None
+        A template mesh file with landmarks (sidecar) to use instead of the
+        regular UV grid: it is placed and unwrapped like a scan and moved onto the
+        reference landmarks by a TPS, so its topology becomes the model's.
     gpa : {"similarity", "rigid", "none"}
     variance_fraction : float
         Variance kept by the PCA (ignored when ``n_components`` is set).
@@ -109,6 +113,7 @@ class BuildConfig:
     flow_smooth: float = 0.02
     template_spacing: float = 4.0
     template_coverage: float = 0.9
+    template: str | None = None
     gpa: str = "similarity"
     variance_fraction: float = 0.99
     n_components: int | None = None
@@ -457,7 +462,11 @@ def build(scans, out, config: BuildConfig | None = None, *, attributes=None, pro
     for j in bar(range(n), desc="template"):
         coverage += warp_mask(uv(j).mask, np.load(map_file(good[j]), allow_pickle=False))
     region = _face_region(coverage >= cfg.template_coverage * n, ref_lm)
-    template = grid_template(region, spacing=cfg.template_spacing, landmarks=ref_lm)
+    if cfg.template:
+        template = template_from_mesh(cfg.template, layout, ref_lm, size)
+    else:
+        template = grid_template(region, spacing=cfg.template_spacing, landmarks=ref_lm)
+    template_ids = np.arange(template.n_vertices)
     timings["template"] = time.perf_counter() - t0
 
     # ---- stage 4: resampling ------------------------------------------------------------
@@ -487,7 +496,11 @@ def build(scans, out, config: BuildConfig | None = None, *, attributes=None, pro
     keep = present.any(axis=0)  # template vertices seen by no scan cannot be modelled
     if not keep.all():
         log.warning("dropping %d template vertices missing in every scan", int((~keep).sum()))
+        if cfg.template:
+            log.warning("the user template loses %d vertices no scan covers; template.npz "
+                        "'source_index' maps the model's vertices to the template's", int((~keep).sum()))
         template, idx = template.subset(keep)
+        template_ids = template_ids[idx]
         shapes, colors, present = shapes[:, idx], colors[:, idx], present[:, idx]
         extras = {k: v[:, idx] for k, v in extras.items()}
     model = build_model(shapes, colors, template.faces, mask=present, gpa=cfg.gpa,
@@ -510,6 +523,7 @@ def build(scans, out, config: BuildConfig | None = None, *, attributes=None, pro
            "colors": colors, "present": present, "faces": template.faces}
     _atomic_npz(corr / "registered.npz", reg)
     _atomic_npz(out / "template.npz", {"pixels": template.pixels, "faces": template.faces,
+                                       "source_index": template_ids,
                                        "landmark_indices": template.landmark_indices
                                        if template.landmark_indices is not None else np.zeros(0, np.int64),
                                        "size": np.array(template.size), "layout": np.array(json.dumps(layout.to_dict()))})
@@ -521,6 +535,42 @@ def build(scans, out, config: BuildConfig | None = None, *, attributes=None, pro
     return BuildResult(model=model, names=good, shapes=shapes, colors=colors, present=present,
                        template=template, extras=extras, failed=failed, timings=timings,
                        flow_history=history, peak_memory_mb=peak, recomputed=recomputed)
+
+
+def template_from_mesh(path, layout: UVLayout, ref_lm: np.ndarray, size) -> Template:
+    """A user-given template mesh as a :class:`Template` in the reference UV image.
+
+    Parameters
+    ----------
+    path : path-like
+        Mesh file with landmarks (the sidecar convention of :func:`mmbuild.io.find_landmarks`).
+    layout : UVLayout
+    ref_lm : (L, 2) float64
+        Reference landmark pixels.
+    size : (int, int)
+
+    Returns
+    -------
+    Template
+        Landmark indices are the template vertices nearest to its landmarks.
+    """
+    from scipy.spatial import cKDTree
+
+    from mmbuild.io import load_mesh
+    from mmbuild.tps import fit_tps
+    from mmbuild.unwrap import project
+
+    mesh = load_mesh(path)
+    if mesh.landmarks is None or mesh.landmarks.shape[0] != ref_lm.shape[0]:
+        n = None if mesh.landmarks is None else mesh.landmarks.shape[0]
+        raise InputError(path, f"a template needs {ref_lm.shape[0]} landmarks, it has {n}")
+    pl = place(mesh, projection=layout.projection)
+    to_px = lambda x: layout.uv_to_pixel(layout.to_uv(project(pl.apply(x), layout.projection)), size)  # noqa: E731
+    warp = fit_tps(to_px(mesh.landmarks), ref_lm)
+    pixels = warp(to_px(mesh.vertices))
+    _, lm_idx = cKDTree(mesh.vertices).query(mesh.landmarks)
+    return Template(pixels=pixels, faces=mesh.faces, landmark_indices=np.asarray(lm_idx, np.int64),
+                    size=tuple(size))
 
 
 def _face_region(covered: np.ndarray, ref_lm: np.ndarray) -> np.ndarray:

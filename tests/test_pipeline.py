@@ -183,3 +183,23 @@ def test_fit_model_to_a_new_scan(builds, gl_rasteriser):
     mean_fit = fit_scan(res.model, ref, synth.make_face(n_vertices=15000, pose="random", seed=5).mesh,
                         rasteriser=gl_rasteriser)
     assert np.linalg.norm(mean_fit.alpha) < np.linalg.norm(fit.alpha) + 1.0
+
+
+def test_user_template_mesh_gives_the_model_its_topology(tmp_path, gl_rasteriser):
+    from mmbuild.io import save_mesh_obj
+
+    tmpl = synth.make_face(n_vertices=3000, seed=4).mesh.replace(name="template")
+    save_mesh_obj(tmp_path / "template.obj", tmpl)  # writes the .ljson landmark sidecar too
+    faces = synth.make_database(4, seed=8, n_vertices=8000, pose="random")
+    truth = [{"gt_s": f.st[:, 0], "gt_t": f.st[:, 1]} for f in faces]
+    cfg = BuildConfig(size=256, template=str(tmp_path / "template.obj"), flow_rounds=1)
+    res = build([f.mesh.replace(name=f"f{i}") for i, f in enumerate(faces)], tmp_path / "out", cfg,
+                attributes=truth, rasteriser=gl_rasteriser)
+    ids = np.load(tmp_path / "out" / "template.npz")["source_index"]
+    assert res.template.n_vertices == len(ids) and len(ids) > 0.9 * tmpl.n_vertices
+    # the model's landmarks are the template's landmark vertices
+    lm_model = res.model.mean_shape[res.model.landmark_indices]
+    assert lm_model.shape == (68, 3)
+    err = gt_error(res)
+    print(f"\nuser template ({tmpl.n_vertices} vertices): correspondence error mean {err.mean:.2f} mm")
+    assert err.mean < 1.5
