@@ -82,10 +82,11 @@ def _mirror() -> np.ndarray:
 #: ``L'[i] = L[MIRROR_68[i]] * (-1, 1, 1)``.
 MIRROR_68 = _mirror()
 
-# The subject's right half and the midline of the canonical configuration (mm). These
-# are the landmarks of the mean face of :mod:`mmbuild.synth` (``evaluate(LANDMARK_ST)``,
-# rounded to 0.01 mm); the left half is their mirror image.
-# --- generated: canonical-68 (do not edit by hand) ---
+# The subject's right half and the midline of the canonical configuration (mm): the
+# landmarks of the mean face of mmbuild.synth, ``evaluate(LANDMARK_ST)`` rounded to 0.01
+# mm (the rows with x <= 0); the left half is their mirror image. Regenerate these rows
+# whenever the synthetic mean face changes (tests/test_synth.py checks the agreement).
+# --- generated: canonical-68 ---
 _RIGHT_AND_MIDLINE = {
     0: (-72.60, 34.00, -2.54),
     1: (-72.94, 14.00, -1.27),
@@ -148,13 +149,16 @@ _CANONICAL = None
 def canonical_68() -> np.ndarray:
     """The canonical 3D configuration of the 68 landmarks.
 
-    An average adult face in millimetres, y up, +z towards the viewer, origin near the
-    head centre (about 89 mm behind the nose tip, the axis of a cylinder through the
-    face contour), exactly bilaterally symmetric (``canonical_68()[MIRROR_68] * (-1, 1, 1)``
-    equals ``canonical_68()``). Outer eye corners are about 93 mm apart, inner corners
-    37 mm, mouth corners 53 mm, the jaw ends (0, 16) 145 mm; the nose tip (30) is the
-    most forward point. It is the landmark set of the mean face of
-    :mod:`mmbuild.synth`.
+    An average adult face in millimetres, y up, +z towards the viewer, the origin near
+    the head centre (within 6 mm of the axis of a vertical cylinder fitted through the
+    landmarks; the nose tip is 89 mm in front of it), exactly bilaterally symmetric
+    (``canonical_68()[MIRROR_68] * (-1, 1, 1)`` equals ``canonical_68()``). Outer eye
+    corners (exocanthia) are 93 mm apart, inner corners 37 mm, mouth corners 53 mm, the
+    contour's ends (0, 16) 145 mm and its points 4 and 12 (near the jaw angles) 111 mm;
+    the nose tip (30) is the most forward point, the contour (0-16) wraps back round the
+    cheeks to z ~ 0 beside the ears. It is the landmark set of the mean face of
+    :mod:`mmbuild.synth` (``evaluate(LANDMARK_ST)``), rounded to 0.01 mm; a similarity
+    Procrustes fit to the ICT-FaceKit neutral face's 68 landmarks leaves 3.1 mm RMS.
 
     Returns
     -------

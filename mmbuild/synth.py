@@ -18,11 +18,16 @@ point on every face**: the correspondence between any two synthetic scans is kno
 exactly, whatever their meshing. Texture (:func:`texture_color`) is also a function
 of ``st``, so it sticks to the anatomy.
 
-:func:`make_face` turns one face into a "scan": a fresh, randomly rotated and jittered
-triangular lattice laid out with uniform density over the 3D surface, triangulated
-per scan (so no two scans share a topology), optional mouth hole, normal noise, rigid
-pose, and a texture atlas that is either contiguous or deliberately cut into shuffled,
-rotated and flipped charts (like a photographic atlas).
+:func:`make_face` turns one face into a "scan": a fresh, randomly rotated, shifted and
+jittered triangular lattice laid out nearly isometrically over the 3D surface (so the
+vertex density is close to uniform), triangulated per scan (no two scans share a
+topology or a vertex), an optional mouth hole cut along the inner lip lines, normal
+noise, a rigid pose, and a texture atlas that is either contiguous or deliberately cut
+into shuffled, rotated and flipped charts (like a photographic atlas).
+
+Between-person variation (:func:`random_identity`) moves the face 3.4 mm RMS on average
+(area-weighted; 1.9-5.0 mm for 90 % of people; 8 mm at the most-moved point, 13 mm for
+1 in 20), close to the 3.3 mm of the ICT-FaceKit light-stage model.
 """
 
 from __future__ import annotations
@@ -338,7 +343,7 @@ def _relief(s, t, a):
 
     # ---- below the mandible the surface turns under the jaw towards the neck
     q = _JAW_LINE(sa / _DEG) + 2.5 - t                 # mm of t below the jaw line
-    w = _under_jaw(q) / (_UNDER_JAW_T - 2.0)
+    w = _under_jaw(q) / (_UNDER_JAW_T - _UNDER_JAW_EDGE)
     cs, sn = np.cos(s), np.sin(s)
     r_neck = _NECK_Z * cs + np.sqrt(_NECK_R ** 2 - (_NECK_Z * sn) ** 2)
     return r + w * (r_neck - r)
@@ -346,6 +351,7 @@ def _relief(s, t, a):
 
 _UNDER_JAW_T = 20.0     # t-extent (mm) of the band in which the surface turns under the jaw
 _UNDER_JAW_DY = 0.3     # dy/dt inside the band: the underside of the jaw is nearly horizontal
+_UNDER_JAW_EDGE = 5.0   # mm of t over which the surface turns round the jaw's edge
 
 
 def _int_smoothstep(x):
@@ -355,9 +361,11 @@ def _int_smoothstep(x):
 
 
 def _under_jaw(q):
-    """Integral over ``q`` of a smooth box that is 1 on (2, T - 2) mm below the jaw line
-    (0 above the line, ``T - 2`` far below), ``T = _UNDER_JAW_T``."""
-    return 2.0 * (_int_smoothstep(q / 2.0) - _int_smoothstep((q - _UNDER_JAW_T + 2.0) / 2.0))
+    """Integral over ``q`` of a smooth box that rises over (0, c) mm below the jaw line,
+    is 1 down to ``T - c`` and falls to 0 at ``T`` (``T = _UNDER_JAW_T``, ``c =
+    _UNDER_JAW_EDGE``): 0 above the line, ``T - c`` far below."""
+    c = _UNDER_JAW_EDGE
+    return c * (_int_smoothstep(q / c) - _int_smoothstep((q - _UNDER_JAW_T + c) / c))
 
 
 _JAW_OPEN_DEG = 18.0                  # jaw rotation at jaw_open = 1
@@ -492,7 +500,7 @@ def _evaluate(s, t, a, e):
     if theta != 0.0:
         # the mandible turns about the hinge (chin down and back) while the condyles
         # glide forward; the skin under the jaw stretches to the (fixed) neck
-        w = _jaw_weight(s, t) * (1.0 - _under_jaw(q) / (_UNDER_JAW_T - 2.0))
+        w = _jaw_weight(s, t) * (1.0 - _under_jaw(q) / (_UNDER_JAW_T - _UNDER_JAW_EDGE))
         c, si = np.cos(theta), np.sin(theta)
         rel_y = P[:, 1] - _HINGE[1]
         rel_z = P[:, 2] - _HINGE[2]
@@ -768,7 +776,7 @@ def texture_color(st: np.ndarray, *, identity=None, texture_seed: int | None = N
     X = s * _R_ARC
 
     # ---- skin: tone and redness from the identity, mottling and pores
-    tone = float(_sigmoid(0.9 * a[17]))
+    tone = float(_sigmoid(1.4 * a[17]))
     light = np.array([0.93, 0.76, 0.65])
     medium = np.array([0.80, 0.58, 0.46])
     dark = np.array([0.46, 0.31, 0.23])
@@ -809,15 +817,15 @@ def texture_color(st: np.ndarray, *, identity=None, texture_seed: int | None = N
         half = 4.0 - 2.4 * along
         inside = _smoothstep((si / _DEG - 7.0) / 5.0) * _smoothstep((58.0 - si / _DEG) / 6.0)
         m = _smoothstep((half - np.abs(ti - brow_c + 0.8 * (1 - along))) / 2.2 + 0.3) * inside
-        dens = np.clip(0.5 + 0.45 * det.n_brow(X[idx], ti), 0.0, 1.0)
-        _blend(col, idx, hair, m * (0.2 + 0.65 * dens))
+        dens = np.clip(0.55 + 0.45 * det.n_brow(X[idx], ti), 0.0, 1.0)
+        _blend(col, idx, hair, m * (0.3 + 0.65 * dens))
 
     # ---- scalp hair and sideburns
     th = _HAIRLINE(sa / _DEG)
     idx = np.flatnonzero(t > th - 12.0)
     if idx.size:
-        hm = _smoothstep((t[idx] - th[idx] + 2.5 * det.n_large(X[idx], t[idx])
-                          + 0.8 * det.n_mid(X[idx], t[idx])) / 4.0 + 0.5)
+        hm = _smoothstep((t[idx] - th[idx] + 2.0 * det.n_large(X[idx], t[idx])
+                          + 0.5 * det.n_mid(X[idx], t[idx])) / 5.0 + 0.5)
         hs = np.clip(0.5 + 0.5 * det.n_hair(X[idx], t[idx]), 0, 1)
         hair_col = hair[None, :] * (0.75 + 0.35 * hs)[:, None]
         _blend(col, idx, hair_col, hm)
@@ -879,7 +887,7 @@ def texture_color(st: np.ndarray, *, identity=None, texture_seed: int | None = N
 
 
 # ---------------------------------------------------------------------------------------
-# per-scan meshing: an area-uniform, randomly rotated, jittered triangular lattice
+# per-scan meshing: a nearly isometric layout, sampled by a rotated, jittered lattice
 # ---------------------------------------------------------------------------------------
 
 class _Layout:
@@ -916,6 +924,7 @@ class _Layout:
                       + np.linalg.norm(np.cross(p11 - p00, p01 - p00), axis=-1))   # (nt, na)
         gap = np.median(area / (0.5 * (seg[:-1] + seg[1:])), axis=1)              # row spacing
         self.y_nodes = np.concatenate([[0.0], np.cumsum(gap)])
+        # area of the layout (mm^2), about the surface's area
         self.area = float(np.sum(0.5 * (self.L[:-1] + self.L[1:]) * np.diff(self.y_nodes)))
 
     def _row(self, t):
@@ -1301,7 +1310,7 @@ class SynthFace:
         The posed scan (vertices, faces, texture atlas, 68 landmarks), ``source="<synthetic>"``.
     st : (n, 2) float64
         Canonical coordinates of every scan vertex: the ground-truth correspondence
-        (vertex ``i`` of any two scans with equal ``st`` is the same anatomical point).
+        (vertices of two scans with equal ``st`` are the same anatomical point).
     identity : (N_IDENTITY,) float64
     expression : (N_EXPRESSION,) float64
     rotation : (3, 3) float64
@@ -1390,8 +1399,10 @@ def make_face(*, identity=None, expression=None, n_vertices: int = 30000, mouth_
     """Make one synthetic textured scan with known ground-truth correspondence.
 
     The surface is sampled afresh for every scan: a randomly rotated, shifted and
-    jittered triangular lattice laid out with uniform density over the 3D surface and
-    triangulated, so scans differ in topology and vertex placement.
+    jittered triangular lattice, laid out nearly isometrically over the (neutral) 3D
+    surface and triangulated, so scans differ in topology and vertex placement. The
+    density follows the neutral face: an expression stretches the mesh like skin (an
+    open mouth without ``mouth_hole`` is spanned by a few large triangles).
 
     Parameters
     ----------

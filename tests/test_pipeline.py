@@ -109,7 +109,8 @@ def true_identity_basis(res, model):
         w[a] = 1
         cols.append(np.cross(w, mu).ravel())
     cols.append(mu.ravel())
-    return np.stack(cols, 1)
+    B = np.stack(cols, 1)
+    return B[:, np.linalg.norm(B, axis=0) > 1e-9]  # the colour-only identity components have no shape
 
 
 def test_learned_shape_space_spans_the_identity_variation(builds):
