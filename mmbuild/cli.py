@@ -3,6 +3,7 @@
     mmbuild unwrap SCAN... -o OUT [--projection cylindrical|spherical] [--size 1024]
     mmbuild synth -o OUT [-n 5] [--vertices 30000]   # write built-in synthetic scans
     mmbuild build SCANS_DIR -o OUT [--config build.toml]
+    mmbuild correspond SCANS_DIR -o OUT              # functional-map landmarks
     mmbuild fit MODEL_DIR SCAN... -o OUT              # fit a built model to new scans
     mmbuild demo -o OUT                              # synthetic scans -> model
     mmbuild bench [--quick]                          # timing table of every stage
@@ -167,6 +168,45 @@ def _cmd_build(args) -> int:
     return 0
 
 
+def _cmd_correspond(args) -> int:
+    """Functional maps from the first landmarked scan to every scan without landmarks."""
+    from mmbuild.correspond import spectrum, transfer_landmarks
+    from mmbuild.io import find_landmarks, load_mesh, save_landmarks
+    from mmbuild.pipeline import discover_scans
+
+    scans = discover_scans(args.scans_dir)
+    refs = [p for p in scans if find_landmarks(p) is not None]
+    if not refs:
+        print(f"mmbuild: error: no scan in {args.scans_dir} has landmarks (one landmarked reference is needed)",
+              file=sys.stderr)
+        return 2
+    ref_path = refs[0]
+    todo = [p for p in scans if p not in refs] if not args.all else [p for p in scans if p != ref_path]
+    out = Path(args.output)
+    out.mkdir(parents=True, exist_ok=True)
+    ref = load_mesh(ref_path)
+    cache = out / "eigenbasis"
+    meshes = [load_mesh(p, landmarks=False) for p in _progress(todo, "load", quiet=args.quiet)]
+    specs = [spectrum(m, cache_dir=cache) for m in _progress([ref] + meshes, "spectra", quiet=args.quiet)]
+    mode = "groupwise" if args.groupwise else "pairwise"
+    if mode == "groupwise":
+        res = transfer_landmarks(ref, meshes, k=args.k, mode=mode, orthonormal=args.orthonormal,
+                                 refine=args.refine, spectra=specs)
+    else:
+        res = []
+        for m, sp in _progress(list(zip(meshes, specs[1:])), "maps", quiet=args.quiet):
+            res += transfer_landmarks(ref, [m], k=args.k, refine=args.refine, spectra=[specs[0], sp])
+    from mmbuild.pipeline import _atomic_save_npy
+
+    for p, r in zip(todo, res):
+        save_landmarks(out / f"{p.stem}.ljson", r.landmarks)
+        _atomic_save_npy(out / f"{p.stem}.fmap.npy", r.C_rs)
+        _atomic_save_npy(out / f"{p.stem}.p2p.npy", r.p2p_rs)
+    print(f"{mode} functional maps from {ref_path.name} to {len(todo)} scan(s): landmarks (.ljson), "
+          f"maps C_rs (.fmap.npy) and point maps p2p_rs (.p2p.npy) in {out}")
+    return 0
+
+
 def _cmd_fit(args) -> int:
     """Fit a built model to new landmarked scans."""
     import numpy as np
@@ -265,6 +305,18 @@ def build_parser() -> argparse.ArgumentParser:
     bd.add_argument("--n-components", dest="n_components", type=int, default=None)
     bd.add_argument("--variance-fraction", dest="variance_fraction", type=float, default=None)
     bd.set_defaults(func=_cmd_build)
+
+    co = sub.add_parser("correspond", help="functional-map landmarks for scans without landmarks")
+    co.add_argument("scans_dir", type=Path)
+    co.add_argument("-o", "--output", type=Path, required=True)
+    g = co.add_mutually_exclusive_group()
+    g.add_argument("--pairwise", action="store_true", help="each scan against the reference (default)")
+    g.add_argument("--groupwise", action="store_true", help="cycle-consistent maps over all scans")
+    co.add_argument("--orthonormal", action="store_true", help="orthonormal groupwise maps")
+    co.add_argument("--refine", action="store_true", help="ZoomOut refinement")
+    co.add_argument("--k", type=int, default=30, help="functional map size")
+    co.add_argument("--all", action="store_true", help="also map the other landmarked scans")
+    co.set_defaults(func=_cmd_correspond)
 
     ft = sub.add_parser("fit", help="fit a built model to new landmarked scans")
     ft.add_argument("model_dir", type=Path, help="a build output folder (model.h5 + template.npz)")

@@ -97,6 +97,15 @@ class BuildConfig:
     n_components : int or None
     n_landmarks : int
         Landmarks each scan must have (68 iBUG points).
+    correspond : {"pairwise", "groupwise", "off"}
+        Scans without landmarks get the first landmarked scan's landmarks through
+        functional maps (:mod:`mmbuild.correspond`); ``"off"``: they fail instead.
+    correspond_k : int
+        Functional map size.
+    correspond_orthonormal : bool
+        Orthonormal groupwise maps.
+    correspond_refine : bool or None
+        ZoomOut refinement of the maps (default: for groupwise maps only).
     """
 
     projection: str = "cylindrical"
@@ -118,6 +127,10 @@ class BuildConfig:
     variance_fraction: float = 0.99
     n_components: int | None = None
     n_landmarks: int = 68
+    correspond: str = "pairwise"
+    correspond_k: int = 30
+    correspond_orthonormal: bool = False
+    correspond_refine: bool | None = None
 
     def __post_init__(self):
         if self.projection not in ("cylindrical", "spherical"):
@@ -128,6 +141,8 @@ class BuildConfig:
             raise InputError("template_coverage", f"must be in (0, 1], got {self.template_coverage}")
         if not 0 < self.flow_scale <= 1:
             raise InputError("flow_scale", f"must be in (0, 1], got {self.flow_scale}")
+        if self.correspond not in ("pairwise", "groupwise", "off"):
+            raise InputError("correspond", f"must be 'pairwise', 'groupwise' or 'off', got {self.correspond!r}")
         if self.gpa not in ("similarity", "rigid", "none"):
             raise InputError("gpa", f"must be 'similarity', 'rigid' or 'none', got {self.gpa!r}")
         object.__setattr__(self, "flow_channels", tuple(self.flow_channels))
@@ -353,6 +368,11 @@ def build(scans, out, config: BuildConfig | None = None, *, attributes=None, pro
     layout = reference_layout(cfg.projection)
     size = (cfg.size, cfg.size)
 
+    # ---- stage 0: functional-map landmarks for scans without any ------------------------
+    t0 = time.perf_counter()
+    transferred = _correspond_stage(scans, names, out, cfg, bar, failed)
+    timings["correspond"] = time.perf_counter() - t0
+
     # ---- stage 1: unwrap (cached per scan) --------------------------------------------
     t0 = time.perf_counter()
     ok_idx, keys, lm_px, recomputed = [], [], [], []
@@ -363,13 +383,17 @@ def build(scans, out, config: BuildConfig | None = None, *, attributes=None, pro
             src, name = scans[i], names[i]
             folder = out / "cache" / name
             try:
+                lm_extra = transferred.get(name)
                 key = _hash_json({"src": _source_key(src), "cfg": cfg.unwrap_key(),
+                                  "lm": None if lm_extra is None else hashlib.sha256(lm_extra.tobytes()).hexdigest(),
                                   "attrs": sorted((attributes[i] if attributes else {}).keys()),
                                   "curv": "curvature" in cfg.flow_channels})
                 key_file = folder / "unwrap.key"
                 if not (key_file.exists() and key_file.read_text() == key and (folder / "uv.json").exists()
                         and (folder / "landmarks_px.npy").exists()):
                     mesh = src if isinstance(src, TexturedMesh) else load_mesh(src)
+                    if mesh.landmarks is None and lm_extra is not None:
+                        mesh = mesh.replace(landmarks=lm_extra)
                     if mesh.landmarks is None:
                         raise InputError(mesh.source, "has no landmarks (give a sidecar landmark file, "
                                                       "see mmbuild.io.find_landmarks)")
@@ -535,6 +559,83 @@ def build(scans, out, config: BuildConfig | None = None, *, attributes=None, pro
     return BuildResult(model=model, names=good, shapes=shapes, colors=colors, present=present,
                        template=template, extras=extras, failed=failed, timings=timings,
                        flow_history=history, peak_memory_mb=peak, recomputed=recomputed)
+
+
+def _has_landmarks(src) -> bool:
+    from mmbuild.io import find_landmarks
+
+    return src.landmarks is not None if isinstance(src, TexturedMesh) else find_landmarks(src) is not None
+
+
+def _correspond_stage(scans, names, out: Path, cfg: BuildConfig, bar, failed: list) -> dict:
+    """Functional-map landmarks for the scans that have none (cached per scan).
+
+    Returns
+    -------
+    dict[str, (L, 3) float64]
+    """
+    from mmbuild.io import load_mesh
+
+    need = [i for i, s in enumerate(scans) if not _has_landmarks(s)]
+    if not need or cfg.correspond == "off":
+        return {}
+    refs = [i for i, s in enumerate(scans) if _has_landmarks(s)]
+    if not refs:
+        log.error("no scan has landmarks: functional maps need one landmarked reference")
+        return {}
+    from mmbuild.correspond import spectrum, transfer_landmarks
+
+    r = refs[0]
+    ref_mesh = scans[r] if isinstance(scans[r], TexturedMesh) else load_mesh(scans[r])
+    ckey = {"ref": _source_key(scans[r]), "mode": cfg.correspond, "k": cfg.correspond_k,
+            "ortho": cfg.correspond_orthonormal, "refine": cfg.correspond_refine, "v": _CACHE_VERSION}
+    result, todo = {}, []
+    for i in need:
+        f = out / "cache" / "correspond" / f"{names[i]}.landmarks.npy"
+        key = _hash_json({**ckey, "src": _source_key(scans[i])})
+        kf = f.with_suffix(".key")
+        if f.exists() and kf.exists() and kf.read_text() == key:
+            result[names[i]] = np.load(f, allow_pickle=False)
+        else:
+            todo.append((i, f, kf, key))
+    if not todo:
+        return result
+    if cfg.correspond == "groupwise":
+        # the whole collection at once (a cached scan is recomputed with the others)
+        todo = [(i, out / "cache" / "correspond" / f"{names[i]}.landmarks.npy", None, None) for i in need]
+        todo = [(i, f, f.with_suffix(".key"), _hash_json({**ckey, "src": _source_key(scans[i])}))
+                for i, f, _, _ in todo]
+    cache_dir = out / "cache" / "eigenbasis"
+    ref_spec = spectrum(ref_mesh, cache_dir=cache_dir)
+    meshes, specs, ok = [], [], []
+    for i, f, kf, key in bar(todo, desc="correspond: spectra"):
+        try:
+            m = scans[i] if isinstance(scans[i], TexturedMesh) else load_mesh(scans[i], landmarks=False)
+            specs.append(spectrum(m, cache_dir=cache_dir))
+            meshes.append(m)
+            ok.append((i, f, kf, key))
+        except (MmbuildError, ValueError, OSError) as exc:
+            log.error("skipping %s: %s", names[i], exc)
+            failed.append({"scan": str(scans[i].source if isinstance(scans[i], TexturedMesh) else scans[i]),
+                           "stage": "correspond", "error": str(exc)})
+    if not ok:
+        return result
+    if cfg.correspond == "groupwise":
+        transfers = transfer_landmarks(ref_mesh, meshes, k=cfg.correspond_k, mode="groupwise",
+                                       orthonormal=cfg.correspond_orthonormal, refine=cfg.correspond_refine,
+                                       spectra=[ref_spec] + specs)
+    else:
+        transfers = []
+        for m, sp in bar(list(zip(meshes, specs)), desc="correspond: maps"):
+            transfers += transfer_landmarks(ref_mesh, [m], k=cfg.correspond_k, refine=cfg.correspond_refine,
+                                            spectra=[ref_spec, sp])
+    for (i, f, kf, key), tr in zip(ok, transfers):
+        f.parent.mkdir(parents=True, exist_ok=True)
+        _atomic_save_npy(f, tr.landmarks)
+        _atomic_text(kf, key)
+        result[names[i]] = tr.landmarks
+    log.info("functional-map landmarks for %d scan(s) from reference %s", len(ok), names[r])
+    return result
 
 
 def template_from_mesh(path, layout: UVLayout, ref_lm: np.ndarray, size) -> Template:

@@ -1,0 +1,100 @@
+"""Functional-map landmarks for unlandmarked scans, and the build that uses them."""
+
+import numpy as np
+import pytest
+
+from mmbuild import synth
+from mmbuild.correspond import spectrum, transfer_landmarks
+from mmbuild.metrics import correspondence_spread
+from mmbuild.pipeline import BuildConfig, build
+
+
+@pytest.fixture(scope="module")
+def faces():
+    return synth.make_database(6, seed=3, n_vertices=6000, pose="random", atlas="shuffled")
+
+
+@pytest.fixture(scope="module")
+def spectra(faces, tmp_path_factory):
+    cache = tmp_path_factory.mktemp("eig")
+    return [spectrum(f.mesh, cache_dir=cache) for f in faces]
+
+
+def test_landmark_transfer_accuracy_and_no_flip(faces, spectra):
+    ref = faces[0].mesh
+    scans = [f.mesh.replace(landmarks=None) for f in faces[1:]]
+    res = transfer_landmarks(ref, scans, spectra=spectra)
+    check_transfer(res, faces)
+
+
+@pytest.mark.parametrize("orthonormal", [False, True])
+def test_groupwise_transfer_has_no_flip(faces, spectra, orthonormal):
+    ref = faces[0].mesh
+    scans = [f.mesh.replace(landmarks=None) for f in faces[1:]]
+    res = transfer_landmarks(ref, scans, spectra=spectra, mode="groupwise", orthonormal=orthonormal)
+    # a flipped map would put about all lateral landmarks on the wrong side; the unconstrained
+    # groupwise maps are less accurate, and a few landmarks near the midline may cross it
+    check_transfer(res, faces, bound=5.0 if orthonormal else 12.0, wrong_side=0.0 if orthonormal else 0.05)
+
+
+def check_transfer(res, faces, bound=4.5, wrong_side=0.0):
+    errs, flips, n_lateral = [], 0, 0
+    for r, f in zip(res, faces[1:]):
+        truth = f.mesh.landmarks
+        errs.append(np.linalg.norm(r.landmarks - truth, axis=1))
+        # left/right in the face's own canonical frame (x = the subject's left)
+        x_est = f.to_canonical(r.landmarks)[:, 0]
+        x_true = f.to_canonical(truth)[:, 0]
+        lateral = np.abs(x_true) > 15.0
+        flips += int(np.sum(np.sign(x_est[lateral]) != np.sign(x_true[lateral])))
+        n_lateral += int(lateral.sum())
+        assert r.p2p_rs.shape == (faces[0].mesh.n_vertices,) and r.p2p_rs.max() < f.mesh.n_vertices
+    e = np.concatenate(errs)
+    print(f"\nfunctional-map landmark transfer: mean {e.mean():.2f} mm, median {np.median(e):.2f}, "
+          f"95th pct {np.percentile(e, 95):.2f} mm; lateral landmarks on the wrong side: {flips}")
+    assert flips <= wrong_side * n_lateral
+    assert e.mean() < bound
+
+
+def test_reference_maps_to_itself(faces, spectra):
+    ref = faces[0].mesh
+    res = transfer_landmarks(ref, [ref.replace(landmarks=None)], spectra=[spectra[0], spectra[0]])
+    assert np.linalg.norm(res[0].landmarks - ref.landmarks, axis=1).max() < 3.0
+
+
+def test_errors_name_the_problem(faces):
+    with pytest.raises(ValueError, match="reference needs landmarks"):
+        transfer_landmarks(faces[0].mesh.replace(landmarks=None), [faces[1].mesh])
+    with pytest.raises(ValueError, match="groupwise"):
+        transfer_landmarks(faces[0].mesh, [faces[1].mesh], orthonormal=True)
+
+
+def _gt_error(res):
+    st = np.stack([res.extras["gt_s"], res.extras["gt_t"]], axis=-1)
+    ok = res.present & np.isfinite(st).all(-1)
+    pts = synth.evaluate(np.nan_to_num(st.reshape(-1, 2))).reshape(st.shape[:2] + (3,))
+    pts[~ok] = np.nan
+    return correspondence_spread(pts, ok)
+
+
+def test_build_with_one_landmarked_reference(tmp_path, gl_rasteriser):
+    """10 scans without landmarks get them from functional maps (one landmarked reference); the
+    model's correspondence error is within 1.5x of the fully landmarked build."""
+    faces = synth.make_database(11, seed=11, n_vertices=8000, pose="random", atlas="shuffled")
+    truth = [{"gt_s": f.st[:, 0], "gt_t": f.st[:, 1]} for f in faces]
+    cfg = BuildConfig(size=512, template_spacing=2.0)
+    out = {}
+    for unl in (False, True):
+        scans = [f.mesh.replace(name=f"f{i}", landmarks=f.mesh.landmarks if (i == 0 or not unl) else None)
+                 for i, f in enumerate(faces)]
+        res = build(scans, tmp_path / f"u{unl}", cfg, attributes=truth, rasteriser=gl_rasteriser)
+        assert len(res.names) == len(faces) and not res.failed
+        out[unl] = _gt_error(res)
+    print(f"\nbuild, landmarked: {out[False].mean:.3f} mm; 1 landmarked + {len(faces) - 1} functional-map: "
+          f"{out[True].mean:.3f} mm (ratio {out[True].mean / out[False].mean:.2f})")
+    assert out[True].mean < 1.5 * out[False].mean
+    # the transferred landmarks are cached: a re-run recomputes nothing
+    scans = [f.mesh.replace(name=f"f{i}", landmarks=f.mesh.landmarks if i == 0 else None)
+             for i, f in enumerate(faces)]
+    again = build(scans, tmp_path / "uTrue", cfg, attributes=truth, rasteriser=gl_rasteriser)
+    assert again.recomputed == [] and again.timings["correspond"] < 5.0
