@@ -322,6 +322,8 @@ def write_image(path, array, *, half: bool = False, bits: int = 8, channels=None
     spec.attribute("oiio:UnassociatedAlpha", 1)  # colour is not premultiplied by alpha
     if suffix == ".exr" and compression is not None:
         spec.attribute("compression", str(compression))
+    if suffix == ".png":
+        spec.attribute("png:compressionLevel", 1)  # ~3x faster than the default 6, ~10% larger
 
     def write(tmp):
         out = oiio.ImageOutput.create(str(tmp))

@@ -159,17 +159,15 @@ def preview_image(images: UVImages) -> np.ndarray:
     (H, 2W, 3) uint8
     """
     m = images.mask
+    h, w = m.shape
+    out = np.zeros((h, 2 * w, 3), np.float32)
     if images.texture is not None:
-        left = np.nan_to_num(images.texture[:, :, :3], nan=0.0)
-        if left.shape[2] == 1:
-            left = np.repeat(left, 3, axis=2)
+        tex = images.texture[:, :, :3]
+        out[:, :w][m] = tex[m] if tex.shape[2] == 3 else np.repeat(tex[m], 3, axis=1)
     else:
-        light = np.array([0.3, 0.4, 0.866])
-        shade = np.clip(np.nan_to_num(images.normals) @ light, 0, 1)
-        left = np.repeat(shade[:, :, None], 3, axis=2)
-    right = 0.5 * (np.nan_to_num(images.normals) + 1.0)
-    out = np.concatenate([left, right], axis=1)
-    out[np.concatenate([~m, ~m], axis=1)] = 0.0
+        light = np.array([0.3, 0.4, 0.866], np.float32)
+        out[:, :w][m] = np.clip(images.normals[m] @ light, 0, 1)[:, None]
+    out[:, w:][m] = 0.5 * (images.normals[m] + 1.0)
     return (np.clip(out, 0, 1) * 255 + 0.5).astype(np.uint8)
 
 
