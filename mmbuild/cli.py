@@ -12,7 +12,6 @@
 from __future__ import annotations
 
 import argparse
-import json
 import logging
 import sys
 import time
@@ -28,11 +27,11 @@ def _progress(iterable, desc: str, total=None, quiet=False):
 
 
 def _write_failed(out: Path, failed: list) -> None:
-    from mmbuild.uvmap import _atomic_json
+    from mmbuild.io import save_json
 
     path = out / "failed.json"
     if failed:
-        _atomic_json(path, failed)
+        save_json(path, failed)
     elif path.exists():
         path.unlink()
 
@@ -196,12 +195,12 @@ def _cmd_correspond(args) -> int:
         res = []
         for m, sp in _progress(list(zip(meshes, specs[1:])), "maps", quiet=args.quiet):
             res += transfer_landmarks(ref, [m], k=args.k, refine=args.refine, spectra=[specs[0], sp])
-    from mmbuild.pipeline import _atomic_save_npy
+    from mmbuild.io import save_npy
 
     for p, r in zip(todo, res):
         save_landmarks(out / f"{p.stem}.ljson", r.landmarks)
-        _atomic_save_npy(out / f"{p.stem}.fmap.npy", r.C_rs)
-        _atomic_save_npy(out / f"{p.stem}.p2p.npy", r.p2p_rs)
+        save_npy(out / f"{p.stem}.fmap.npy", r.C_rs)
+        save_npy(out / f"{p.stem}.p2p.npy", r.p2p_rs)
     print(f"{mode} functional maps from {ref_path.name} to {len(todo)} scan(s): landmarks (.ljson), "
           f"maps C_rs (.fmap.npy) and point maps p2p_rs (.p2p.npy) in {out}")
     return 0
@@ -216,7 +215,7 @@ def _cmd_fit(args) -> int:
     from mmbuild.io import load_mesh, save_mesh_ply
     from mmbuild.mesh import MmbuildError
     from mmbuild.rasterise import UVRasteriser
-    from mmbuild.uvmap import _atomic_json
+    from mmbuild.io import save_json
 
     model_dir = Path(args.model_dir)
     model = load_statismo(model_dir / "model.h5")
@@ -235,7 +234,7 @@ def _cmd_fit(args) -> int:
             stem = Path(p).stem
             cols = None if res.colors is None else np.clip(res.colors, 0, 1)
             save_mesh_ply(out / f"{stem}.fit.ply", res.vertices, model.faces, colors=cols)
-            _atomic_json(out / f"{stem}.fit.json", {
+            save_json(out / f"{stem}.fit.json", {
                 "scan": str(p), "rms": res.rms, "coverage": float(res.present.mean()),
                 "alpha": res.alpha.tolist(), "beta": None if res.beta is None else res.beta.tolist()})
             print(f"{p}: rms {res.rms:.3f}, {100 * res.present.mean():.1f}% of the template covered")

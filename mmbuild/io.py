@@ -118,6 +118,37 @@ def _write_bytes_atomic(path, data: bytes) -> Path:
     return _atomic_write(path, write)
 
 
+def atomic_write(path, write) -> Path:
+    """Write a file through ``write(tmp_path)`` under a temporary name, then rename it to
+    ``path`` (no partial file is ever left at ``path``). Returns ``path``."""
+    return _atomic_write(path, write)
+
+
+def save_text(path, text: str) -> Path:
+    """Write a text file atomically."""
+    return _write_bytes_atomic(path, text.encode("utf-8"))
+
+
+def save_json(path, obj) -> Path:
+    """Write a JSON file atomically."""
+    import json
+
+    return save_text(path, json.dumps(obj, indent=2))
+
+
+def save_npy(path, array) -> Path:
+    """Write one array as ``.npy`` atomically (read it back with ``allow_pickle=False``)."""
+    a = np.asarray(array)
+    if a.dtype == object:
+        raise ValueError(f"{path}: object arrays are not written (they would need pickle)")
+    return _atomic_write(path, lambda tmp: np.save(tmp, a, allow_pickle=False))
+
+
+def save_npz(path, arrays: dict) -> Path:
+    """Write several arrays as ``.npz`` atomically."""
+    return _atomic_write(path, lambda tmp: np.savez(tmp, **arrays))
+
+
 def _decode_text(data: bytes, path, what: str) -> str:
     if b"\x00" in data:
         raise InputError(path, f"contains binary data; it is not a text {what} file (corrupt?)")

@@ -27,13 +27,13 @@ import logging
 import os
 import resource
 import shutil
-import tempfile
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
+from mmbuild.io import save_npy, save_npz, save_text
 from mmbuild.align import flow_feature, groupwise_flow, landmark_pixels, reference_landmarks, tps_map
 from mmbuild.mesh import InputError, MmbuildError, TexturedMesh
 from mmbuild.placement import place
@@ -267,28 +267,6 @@ def _source_key(src) -> str:
     return h.hexdigest()[:20]
 
 
-def _atomic_save_npy(path: Path, array: np.ndarray) -> None:
-    fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp.npy", dir=path.parent)
-    os.close(fd)
-    try:
-        np.save(tmp, array)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-
-
-def _atomic_text(path: Path, text: str) -> None:
-    fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "w") as fh:
-            fh.write(text)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-
-
 def _toml(d: dict) -> str:
     def val(v):
         if isinstance(v, bool):
@@ -346,7 +324,8 @@ def build(scans, out, config: BuildConfig | None = None, *, attributes=None, pro
     -------
     BuildResult
     """
-    from mmbuild.export import save_component_meshes, save_npz, save_statismo
+    from mmbuild.export import save_component_meshes, save_statismo
+    from mmbuild.export import save_npz as save_model_npz
     from mmbuild.io import load_mesh, save_mesh_ply
     from mmbuild.model import build_model
     from mmbuild.rasterise import UVRasteriser
@@ -364,13 +343,13 @@ def build(scans, out, config: BuildConfig | None = None, *, attributes=None, pro
     if len(set(names)) != len(names):
         dup = sorted({n for n in names if names.count(n) > 1})
         raise InputError("scans", f"scan names must be unique, repeated: {dup}")
-    _atomic_text(out / "build.toml", _toml(cfg.to_dict()))
+    save_text(out / "build.toml", _toml(cfg.to_dict()))
     layout = reference_layout(cfg.projection)
     size = (cfg.size, cfg.size)
 
     # ---- stage 0: functional-map landmarks for scans without any ------------------------
     t0 = time.perf_counter()
-    transferred = _correspond_stage(scans, names, out, cfg, bar, failed)
+    transferred, skip = _correspond_stage(scans, names, out, cfg, bar, failed)
     timings["correspond"] = time.perf_counter() - t0
 
     # ---- stage 1: unwrap (cached per scan) --------------------------------------------
@@ -381,6 +360,8 @@ def build(scans, out, config: BuildConfig | None = None, *, attributes=None, pro
     try:
         for i in bar(range(len(scans)), desc="unwrap"):
             src, name = scans[i], names[i]
+            if i in skip:
+                continue  # already recorded by the correspondence stage
             folder = out / "cache" / name
             try:
                 lm_extra = transferred.get(name)
@@ -416,8 +397,8 @@ def build(scans, out, config: BuildConfig | None = None, *, attributes=None, pro
                     folder.mkdir(parents=True)
                     save_uv_images(folder, images, compression="none", preview=False)
                     px = landmark_pixels(images.placement.apply(mesh.landmarks), layout, size)
-                    _atomic_save_npy(folder / "landmarks_px.npy", px)
-                    _atomic_text(key_file, key)
+                    save_npy(folder / "landmarks_px.npy", px)
+                    save_text(key_file, key)
                     recomputed.append(name)
                 px = np.load(folder / "landmarks_px.npy", allow_pickle=False)
                 ok_idx.append(i)
@@ -460,7 +441,7 @@ def build(scans, out, config: BuildConfig | None = None, *, attributes=None, pro
         for j in bar(range(n), desc="tps"):
             m = tps_map(lm_px[j], ref_lm, size, regularisation=cfg.tps_regularisation, stride=cfg.tps_stride)
             work[j] = out / "cache" / good[j] / "map-work.npy"
-            _atomic_save_npy(work[j], m)
+            save_npy(work[j], m)
         if cfg.flow and cfg.flow_rounds > 0:
             def load(j):
                 im = uv(j)
@@ -468,7 +449,7 @@ def build(scans, out, config: BuildConfig | None = None, *, attributes=None, pro
                                     curvature=im.extras.get("_mean_curvature")), im.mask
 
             history = groupwise_flow(n, load, lambda j: np.load(work[j], allow_pickle=False),
-                                     lambda j, m: _atomic_save_npy(work[j], m), rounds=cfg.flow_rounds,
+                                     lambda j, m: save_npy(work[j], m), rounds=cfg.flow_rounds,
                                      scale=cfg.flow_scale, flow_kwargs={"method": cfg.flow_method, "preset": cfg.flow_preset,
                                                   "max_flow_px": cfg.flow_max * cfg.size * cfg.flow_scale,
                                                   "smooth": cfg.flow_smooth * cfg.size * cfg.flow_scale},
@@ -532,7 +513,7 @@ def build(scans, out, config: BuildConfig | None = None, *, attributes=None, pro
                         landmark_indices=template.landmark_indices)
     save_statismo(out / "model.h5", model, metadata={"builder": "mmbuild", "config": json.dumps(cfg.to_dict()),
                                                      "scans": json.dumps(good)})
-    save_npz(out / "model.npz", model)
+    save_model_npz(out / "model.npz", model)
     save_component_meshes(out / "model_meshes", model)
     corr = out / "correspondence"
     corr.mkdir(exist_ok=True)
@@ -545,8 +526,8 @@ def build(scans, out, config: BuildConfig | None = None, *, attributes=None, pro
                       colors=np.nan_to_num(np.where(miss[:, None], model.mean_color, colors[j])))
     reg = {"names": np.array(good), "shapes_scan_frame": np.stack([placements[j].invert(shapes[j]) for j in range(n)]),
            "colors": colors, "present": present, "faces": template.faces}
-    _atomic_npz(corr / "registered.npz", reg)
-    _atomic_npz(out / "template.npz", {"pixels": template.pixels, "faces": template.faces,
+    save_npz(corr / "registered.npz", reg)
+    save_npz(out / "template.npz", {"pixels": template.pixels, "faces": template.faces,
                                        "source_index": template_ids,
                                        "landmark_indices": template.landmark_indices
                                        if template.landmark_indices is not None else np.zeros(0, np.int64),
@@ -572,17 +553,19 @@ def _correspond_stage(scans, names, out: Path, cfg: BuildConfig, bar, failed: li
 
     Returns
     -------
-    dict[str, (L, 3) float64]
+    landmarks : dict[str, (L, 3) float64]
+    failed : set of int
+        Scans that failed here (already recorded in ``failed``).
     """
     from mmbuild.io import load_mesh
 
     need = [i for i, s in enumerate(scans) if not _has_landmarks(s)]
     if not need or cfg.correspond == "off":
-        return {}
+        return {}, set()
     refs = [i for i, s in enumerate(scans) if _has_landmarks(s)]
     if not refs:
         log.error("no scan has landmarks: functional maps need one landmarked reference")
-        return {}
+        return {}, set()
     from mmbuild.correspond import spectrum, transfer_landmarks
 
     r = refs[0]
@@ -599,7 +582,7 @@ def _correspond_stage(scans, names, out: Path, cfg: BuildConfig, bar, failed: li
         else:
             todo.append((i, f, kf, key))
     if not todo:
-        return result
+        return result, set()
     if cfg.correspond == "groupwise":
         # the whole collection at once (a cached scan is recomputed with the others)
         todo = [(i, out / "cache" / "correspond" / f"{names[i]}.landmarks.npy", None, None) for i in need]
@@ -607,7 +590,7 @@ def _correspond_stage(scans, names, out: Path, cfg: BuildConfig, bar, failed: li
                 for i, f, _, _ in todo]
     cache_dir = out / "cache" / "eigenbasis"
     ref_spec = spectrum(ref_mesh, cache_dir=cache_dir)
-    meshes, specs, ok = [], [], []
+    meshes, specs, ok, bad = [], [], [], set()
     for i, f, kf, key in bar(todo, desc="correspond: spectra"):
         try:
             m = scans[i] if isinstance(scans[i], TexturedMesh) else load_mesh(scans[i], landmarks=False)
@@ -616,10 +599,11 @@ def _correspond_stage(scans, names, out: Path, cfg: BuildConfig, bar, failed: li
             ok.append((i, f, kf, key))
         except (MmbuildError, ValueError, OSError) as exc:
             log.error("skipping %s: %s", names[i], exc)
+            bad.add(i)
             failed.append({"scan": str(scans[i].source if isinstance(scans[i], TexturedMesh) else scans[i]),
                            "stage": "correspond", "error": str(exc)})
     if not ok:
-        return result
+        return result, bad
     if cfg.correspond == "groupwise":
         transfers = transfer_landmarks(ref_mesh, meshes, k=cfg.correspond_k, mode="groupwise",
                                        orthonormal=cfg.correspond_orthonormal, refine=cfg.correspond_refine,
@@ -631,11 +615,11 @@ def _correspond_stage(scans, names, out: Path, cfg: BuildConfig, bar, failed: li
                                             spectra=[ref_spec, sp])
     for (i, f, kf, key), tr in zip(ok, transfers):
         f.parent.mkdir(parents=True, exist_ok=True)
-        _atomic_save_npy(f, tr.landmarks)
-        _atomic_text(kf, key)
+        save_npy(f, tr.landmarks)
+        save_text(kf, key)
         result[names[i]] = tr.landmarks
     log.info("functional-map landmarks for %d scan(s) from reference %s", len(ok), names[r])
-    return result
+    return result, bad
 
 
 def template_from_mesh(path, layout: UVLayout, ref_lm: np.ndarray, size) -> Template:
@@ -710,20 +694,9 @@ def _complete(model, shape: np.ndarray, present: np.ndarray) -> np.ndarray:
     return proj.to_model.inverse().apply(rec)
 
 
-def _atomic_npz(path: Path, arrays: dict) -> None:
-    fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp.npz", dir=path.parent)
-    os.close(fd)
-    try:
-        np.savez(tmp, **arrays)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-
-
 def _write_failed(out: Path, failed: list) -> None:
     path = out / "failed.json"
     if failed:
-        _atomic_text(path, json.dumps(failed, indent=2))
+        save_text(path, json.dumps(failed, indent=2))
     elif path.exists():
         path.unlink()

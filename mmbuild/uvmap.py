@@ -22,8 +22,6 @@ from __future__ import annotations
 
 import json
 import logging
-import os
-import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -171,17 +169,6 @@ def preview_image(images: UVImages) -> np.ndarray:
     return (np.clip(out, 0, 1) * 255 + 0.5).astype(np.uint8)
 
 
-def _atomic_json(path: Path, obj) -> None:
-    fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "w") as fh:
-            json.dump(obj, fh, indent=2)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-
-
 def save_uv_images(folder, images: UVImages, *, half_texture: bool = True,
                    compression: str | None = "zip", preview: bool = True) -> dict:
     """Write a scan's UV images (see the module docstring for the files).
@@ -203,7 +190,7 @@ def save_uv_images(folder, images: UVImages, *, half_texture: bool = True,
     dict[str, Path]
         The files written, by kind.
     """
-    from mmbuild.io import write_image
+    from mmbuild.io import save_json, write_image
 
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
@@ -245,7 +232,7 @@ def save_uv_images(folder, images: UVImages, *, half_texture: bool = True,
         "files": {k: p.name for k, p in files.items()},
     }
     files["json"] = folder / f"{name}.json"
-    _atomic_json(files["json"], meta)
+    save_json(files["json"], meta)
     return files
 
 

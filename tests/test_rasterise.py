@@ -3,7 +3,7 @@ import numpy as np
 import pytest
 
 from meshes import cylinder, uv_sphere
-from mmbuild.rasterise import (UVRasteriser, create_context, interpolate, load_shader,
+from mmbuild.rasterise import (create_context, interpolate, load_shader,
                                rasterise_reference, sample_texture)
 from mmbuild.unwrap import UVLayout, project, unwrap
 
