@@ -25,11 +25,11 @@ import cv2
 import numpy as np
 
 from mmbuild.flow import compose_maps, estimate_flow
-from mmbuild.tps import dense_map, fit_tps, warp_image, warp_mask
+from mmbuild.tps import dense_map, fit_tps, identity_map, warp_image, warp_mask
 from mmbuild.unwrap import UVLayout, project
 
 __all__ = ["landmark_pixels", "reference_landmarks", "tps_map", "flow_feature", "FlowRound",
-           "groupwise_flow", "warp_with_map"]
+           "anchor_map", "groupwise_flow", "warp_with_map"]
 
 log = logging.getLogger(__name__)
 
@@ -85,7 +85,15 @@ def tps_map(scan_pixels: np.ndarray, ref_pixels: np.ndarray, size, *, regularisa
     -------
     (H, W, 2) float32
     """
-    tps = fit_tps(ref_pixels, scan_pixels, regularisation=regularisation)
+    try:
+        tps = fit_tps(ref_pixels, scan_pixels, regularisation=regularisation)
+    except ValueError as exc:
+        if "coincide" not in str(exc) or regularisation > 0:
+            raise
+        # coincident reference landmarks (e.g. closed-mouth inner lips): a slightly smoothing
+        # spline averages the scan's points there instead of failing the build
+        log.warning("coincident reference landmarks: TPS with regularisation 1e-3 (%s)", exc)
+        tps = fit_tps(ref_pixels, scan_pixels, regularisation=1e-3)
     return dense_map(tps, size, stride=stride)
 
 
@@ -171,10 +179,38 @@ def _resize_flow(flow: np.ndarray, size) -> np.ndarray:
     return up
 
 
+def anchor_map(map_xy: np.ndarray, ref_pixels: np.ndarray, scan_pixels: np.ndarray, *,
+               regularisation: float = 1.0) -> np.ndarray:
+    """Correct a map so the reference landmarks land exactly on the scan's landmarks again.
+
+    The residual ``map(ref_l) - scan_l`` at the landmarks is interpolated by a TPS over
+    the reference image and subtracted: the flow keeps its detail between landmarks but
+    cannot drag the landmarks (or slide the whole scan) away from where they were placed.
+
+    Parameters
+    ----------
+    map_xy : (H, W, 2) float32
+    ref_pixels, scan_pixels : (L, 2) float64
+
+    Returns
+    -------
+    (H, W, 2) float32
+    """
+    from scipy.ndimage import map_coordinates
+
+    h, w = map_xy.shape[:2]
+    rc = np.stack([ref_pixels[:, 1], ref_pixels[:, 0]])
+    at = np.stack([map_coordinates(map_xy[:, :, c], rc, order=1, mode="nearest") for c in (0, 1)], axis=1)
+    resid = at - scan_pixels
+    tps = fit_tps(ref_pixels, ref_pixels + resid, regularisation=regularisation)
+    disp = dense_map(tps, (h, w)) - identity_map((h, w))
+    return (map_xy - disp).astype(np.float32)
+
+
 def groupwise_flow(n_scans: int, load: Callable[[int], tuple], get_map: Callable[[int], np.ndarray],
                    put_map: Callable[[int, np.ndarray], None], *, rounds: int = 3,
                    min_coverage: float = 0.5, scale: float = 1.0, flow_kwargs: dict | None = None,
-                   progress: Callable | None = None) -> list:
+                   anchors: tuple | None = None, progress: Callable | None = None) -> list:
     """Groupwise optical-flow refinement of every scan's map.
 
     Parameters
@@ -192,6 +228,8 @@ def groupwise_flow(n_scans: int, load: Callable[[int], tuple], get_map: Callable
         Estimate flow at this fraction of the reference resolution (then upsample).
     flow_kwargs : dict, optional
         Passed to :func:`mmbuild.flow.estimate_flow`.
+    anchors : (ref_pixels (L, 2), scan_pixels (N, L, 2)), optional
+        Landmarks the maps must keep (see :func:`anchor_map`), applied after every round.
     progress : callable, optional
         Wraps an iterable (e.g. a tqdm factory) for progress reporting.
 
@@ -239,7 +277,10 @@ def groupwise_flow(n_scans: int, load: Callable[[int], tuple], get_map: Callable
                 flow = _resize_flow(flow, ref.shape[:2])
             else:
                 flow = estimate_flow(ref, warped, mask=ref_mask, source_mask=wmask, **flow_kwargs)
-            put_map(i, compose_maps(m, flow))
+            new = compose_maps(m, flow)
+            if anchors is not None:
+                new = anchor_map(new, anchors[0], anchors[1][i])
+            put_map(i, new)
             mag = np.linalg.norm(flow, axis=2)[both]
             total_flow += float(mag.sum())
             n_px += int(both.sum())

@@ -82,6 +82,10 @@ class BuildConfig:
         Sigma of the confidence-weighted Gaussian smoothing of the flow, as a fraction of
         ``size`` (scans of different people share structure, not skin detail: the flow
         must be smooth).
+    flow_anchor : bool
+        Keep every scan's landmarks fixed through the flow rounds (the flow refines
+        between landmarks but cannot drift away from them: without it the flow
+        drifted by ~2 mm on ICT-FaceKit identities).
     template_spacing : float
         Template grid step in UV pixels.
     template_coverage : float
@@ -117,9 +121,10 @@ class BuildConfig:
     flow_scale: float = 0.25
     flow_method: str = "dis"
     flow_preset: str = "medium"
-    flow_channels: tuple = ("curvature",)
+    flow_channels: tuple = ("texture", "curvature")
     flow_max: float = 0.012
     flow_smooth: float = 0.02
+    flow_anchor: bool = True
     template_spacing: float = 4.0
     template_coverage: float = 0.9
     template: str | None = None
@@ -166,7 +171,7 @@ class BuildConfig:
 
     def align_key(self) -> dict:
         keys = ("tps_regularisation", "tps_stride", "flow", "flow_rounds", "flow_scale", "flow_method",
-                "flow_preset", "flow_channels", "flow_max", "flow_smooth")
+                "flow_preset", "flow_channels", "flow_max", "flow_smooth", "flow_anchor")
         return {k: self.to_dict()[k] for k in keys}
 
 
@@ -453,6 +458,7 @@ def build(scans, out, config: BuildConfig | None = None, *, attributes=None, pro
                                      scale=cfg.flow_scale, flow_kwargs={"method": cfg.flow_method, "preset": cfg.flow_preset,
                                                   "max_flow_px": cfg.flow_max * cfg.size * cfg.flow_scale,
                                                   "smooth": cfg.flow_smooth * cfg.size * cfg.flow_scale},
+                                     anchors=(ref_lm, lm_px) if cfg.flow_anchor else None,
                                      progress=bar)
         for j in range(n):
             for old in (out / "cache" / good[j]).glob("map-*.npy"):

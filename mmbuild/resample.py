@@ -167,20 +167,41 @@ def grid_template(region: np.ndarray, *, spacing: float = 4.0, landmarks: np.nda
     pts = pts[inside]
     lm_idx = None
     if landmarks is not None:
-        lm = np.asarray(landmarks, dtype=np.float64)
+        lm = np.asarray(landmarks, dtype=np.float64).copy()
         if lm.ndim != 2 or lm.shape[1] != 2:
             raise ValueError(f"landmarks must have shape (L, 2), got {lm.shape}")
+        # landmarks on the rim of a hole (open mouth, eye openings) can fall just outside the
+        # region: snap them to the nearest pixel whose bilinear footprint is inside
+        core = region.copy()
+        core[:-1, :] &= region[1:, :]
+        core[:, :-1] &= core[:, 1:]
+        _, ok = bilinear(region.astype(np.float32), lm, mask=region)
+        if not ok.all() and core.any():
+            from scipy import ndimage
+
+            _, (iy, ix) = ndimage.distance_transform_edt(~core, return_indices=True)
+            for j in np.flatnonzero(~ok):
+                y = int(np.clip(np.rint(lm[j, 1]), 0, h - 1))
+                x = int(np.clip(np.rint(lm[j, 0]), 0, w - 1))
+                lm[j] = [ix[y, x] + 0.5, iy[y, x] + 0.5]
+            log.warning("%d template landmarks snapped onto the template region (%.1f px at most)",
+                        int((~ok).sum()), float(np.abs(lm - np.asarray(landmarks)).max()))
         d = np.sqrt(((pts[:, None, :] - lm[None]) ** 2).sum(-1)).min(1) if len(pts) else np.zeros(0)
         pts = pts[d >= min_landmark_gap * spacing]
-        lm_idx = np.arange(len(pts), len(pts) + len(lm), dtype=np.int64)
-        pts = np.concatenate([pts, lm])
+        # coincident landmarks (closed-mouth inner lips, snapped rim points) share a vertex
+        uniq, inverse = np.unique(np.round(lm, 6), axis=0, return_inverse=True)
+        lm_idx = len(pts) + inverse.reshape(-1).astype(np.int64)
+        pts = np.concatenate([pts, uniq])
     tri = Delaunay(pts)
     faces = tri.simplices.astype(np.int64)
     # drop triangles leaving the region (concave borders) or spanning holes
     cent = pts[faces].mean(1)
     _, cent_in = bilinear(region.astype(np.float32), cent, mask=region)
     edge = np.linalg.norm(pts[faces] - pts[np.roll(faces, 1, axis=1)], axis=2).max(1)
-    faces = faces[cent_in & (edge < 3.0 * spacing)]
+    keep = cent_in
+    if lm_idx is not None:  # a landmark on a concave rim keeps the triangles that reach it
+        keep = keep | np.isin(faces, lm_idx).any(axis=1)
+    faces = faces[keep & (edge < 3.0 * spacing)]
     faces = _orient_ccw_uv(pts, faces)
     used = np.zeros(len(pts), bool)
     used[faces.ravel()] = True

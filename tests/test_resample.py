@@ -78,3 +78,22 @@ def test_template_subset_reindexes():
     assert np.allclose(s.pixels[s.landmark_indices], [[16.2, 16.1]])
     with pytest.raises(ValueError, match="landmark"):
         t.subset(np.zeros(t.n_vertices, bool))
+
+
+def test_coincident_and_off_region_landmarks():
+    """Closed-mouth inner-lip landmarks coincide, and rim landmarks can sit just off the region:
+    both still become template vertices."""
+    from mmbuild.align import tps_map
+
+    h = w = 96
+    yy, xx = np.mgrid[0:h, 0:w]
+    region = ((xx - 48) ** 2 + (yy - 48) ** 2 < 40 ** 2) & ~((xx - 48) ** 2 + (yy - 60) ** 2 < 6 ** 2)
+    lm = np.array([[30.0, 30.0], [30.0, 30.0], [48.0, 60.0], [66.0, 40.0]])  # a duplicate; one in the hole
+    t = grid_template(region, spacing=4, landmarks=lm)
+    assert t.landmark_indices[0] == t.landmark_indices[1]
+    snapped = t.pixels[t.landmark_indices[2]]
+    assert 5.0 <= np.hypot(snapped[0] - 48, snapped[1] - 60) <= 8.0  # moved onto the hole's rim
+    assert set(t.landmark_indices) <= set(np.unique(t.faces))
+    # a TPS through coincident reference landmarks falls back to a smoothing spline
+    m = tps_map(lm + [[1, 0], [3, 0], [0, 1], [0, 0]], lm, (h, w))
+    assert np.isfinite(m).all()
