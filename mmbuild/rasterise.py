@@ -338,7 +338,7 @@ def interpolate(raster: Rasterisation, faces: np.ndarray, values: np.ndarray, *,
         if fid.max() >= f.shape[0]:
             raise ValueError(f"the rasterisation refers to face {int(fid.max())} but faces has {f.shape[0]} rows")
         corners = f[fid]  # (p, 3)
-        v32 = vals.astype(np.float32, copy=False) if vals.dtype != np.float64 else vals
+        v32 = vals.astype(np.float32, copy=False)  # the images are float32 anyway
         acc = b[:, 0:1] * v32[corners[:, 0]]
         acc += b[:, 1:2] * v32[corners[:, 1]]
         acc += b[:, 2:3] * v32[corners[:, 2]]

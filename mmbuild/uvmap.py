@@ -14,7 +14,7 @@ Files written for a scan ``NAME`` into a folder::
     NAME.texture.exr   half    R, G, B (linear copy of the input texture values)
     NAME.extra.exr     float32 one channel per extra scalar (if any)
     NAME.mask.png      8-bit   255 = covered
-    NAME.preview.png   8-bit   texture (or shading) left, normal map right
+    NAME.preview.png   8-bit   texture (or shading) left, normal map right (at most 1024 wide)
     NAME.json          layout, placement, fold fraction, image size
 """
 
@@ -131,17 +131,24 @@ def unwrap_scan(mesh: TexturedMesh, *, projection: str = "cylindrical", size=102
             r.release()
 
     f = placed.faces
-    shape = interpolate(raster, f, placed.vertices)
-    nrm = interpolate(raster, f, vertex_normals(placed.vertices, f))
+    # one gather for every per-vertex attribute: xyz, normals, colours, extras
+    cols = [placed.vertices, vertex_normals(placed.vertices, f)]
+    use_colors = not mesh.has_texture and mesh.vertex_colors is not None
+    if use_colors:
+        cols.append(mesh.vertex_colors)
+    cols += [a[:, None] for a in attrs.values()]
+    stack = interpolate(raster, f, np.hstack([np.asarray(c, dtype=np.float32) for c in cols]))
+    shape, nrm = stack[:, :, 0:3], stack[:, :, 3:6]
     length = np.linalg.norm(nrm, axis=2, keepdims=True)
     nrm = np.divide(nrm, length, out=np.full_like(nrm, np.nan), where=length > 0)
     if mesh.has_texture:
         texture = sample_texture(raster, mesh.faces_uv, mesh.uv, mesh.texture)
-    elif mesh.vertex_colors is not None:
-        texture = interpolate(raster, f, mesh.vertex_colors)
+    elif use_colors:
+        texture = stack[:, :, 6:9]
     else:
         texture = None
-    extras = {k: interpolate(raster, f, a) for k, a in attrs.items()}
+    first = 9 if use_colors else 6
+    extras = {k: stack[:, :, first + j] for j, k in enumerate(attrs)}
     log.info("%s: %s unwrap %dx%d, %.1f%% covered, %.2f%% faces folded", mesh.name, projection,
              raster.size[1], raster.size[0], 100 * raster.mask.mean(), 100 * soup.fold_fraction)
     return UVImages(shape=shape, normals=nrm, mask=raster.mask, texture=texture, layout=layout,
@@ -149,23 +156,31 @@ def unwrap_scan(mesh: TexturedMesh, *, projection: str = "cylindrical", size=102
                     raster=raster, name=mesh.name)
 
 
-def preview_image(images: UVImages) -> np.ndarray:
+def preview_image(images: UVImages, *, max_width: int = 1024) -> np.ndarray:
     """An 8-bit RGB preview: texture (or Lambert shading) left, normal map right.
+
+    Parameters
+    ----------
+    images : UVImages
+    max_width : int
+        The preview is subsampled by an integer step so it is at most this wide.
 
     Returns
     -------
-    (H, 2W, 3) uint8
+    (H', 2W', 3) uint8
     """
-    m = images.mask
+    step = max(1, -(-2 * images.mask.shape[1] // max_width))
+    m = images.mask[::step, ::step]
+    normals = images.normals[::step, ::step]
     h, w = m.shape
     out = np.zeros((h, 2 * w, 3), np.float32)
     if images.texture is not None:
-        tex = images.texture[:, :, :3]
+        tex = images.texture[::step, ::step, :3]
         out[:, :w][m] = tex[m] if tex.shape[2] == 3 else np.repeat(tex[m], 3, axis=1)
     else:
         light = np.array([0.3, 0.4, 0.866], np.float32)
-        out[:, :w][m] = np.clip(images.normals[m] @ light, 0, 1)[:, None]
-    out[:, w:][m] = 0.5 * (images.normals[m] + 1.0)
+        out[:, :w][m] = np.clip(normals[m] @ light, 0, 1)[:, None]
+    out[:, w:][m] = 0.5 * (normals[m] + 1.0)
     return (np.clip(out, 0, 1) * 255 + 0.5).astype(np.uint8)
 
 
