@@ -228,8 +228,10 @@ def groupwise_flow(n_scans: int, load: Callable[[int], tuple], get_map: Callable
         Estimate flow at this fraction of the reference resolution (then upsample).
     flow_kwargs : dict, optional
         Passed to :func:`mmbuild.flow.estimate_flow`.
-    anchors : (ref_pixels (L, 2), scan_pixels (N, L, 2)), optional
-        Landmarks the maps must keep (see :func:`anchor_map`), applied after every round.
+    anchors : (ref_pixels (L, 2), scan_pixels (N, L, 2), trusted (N,) bool), optional
+        Landmarks the maps must keep (see :func:`anchor_map`), applied after every round
+        to the scans whose landmarks are ``trusted`` (hand-placed; landmarks estimated by
+        functional maps are left free for the flow to correct).
     progress : callable, optional
         Wraps an iterable (e.g. a tqdm factory) for progress reporting.
 
@@ -278,7 +280,7 @@ def groupwise_flow(n_scans: int, load: Callable[[int], tuple], get_map: Callable
             else:
                 flow = estimate_flow(ref, warped, mask=ref_mask, source_mask=wmask, **flow_kwargs)
             new = compose_maps(m, flow)
-            if anchors is not None:
+            if anchors is not None and anchors[2][i]:
                 new = anchor_map(new, anchors[0], anchors[1][i])
             put_map(i, new)
             mag = np.linalg.norm(flow, axis=2)[both]

@@ -423,8 +423,10 @@ def build(scans, out, config: BuildConfig | None = None, *, attributes=None, pro
                            f"(see {out / 'failed.json'})")
 
     good = [names[i] for i in ok_idx]
+    trusted = np.array([names[i] not in transferred for i in ok_idx])
     lm_px = np.stack(lm_px)
-    ref_lm = reference_landmarks(lm_px)
+    # the reference layout comes from hand-placed landmarks when there are any
+    ref_lm = reference_landmarks(lm_px[trusted] if trusted.any() else lm_px)
     n = len(good)
 
     # ---- stage 2: alignment (TPS + groupwise flow), cached for the whole group ---------
@@ -458,7 +460,7 @@ def build(scans, out, config: BuildConfig | None = None, *, attributes=None, pro
                                      scale=cfg.flow_scale, flow_kwargs={"method": cfg.flow_method, "preset": cfg.flow_preset,
                                                   "max_flow_px": cfg.flow_max * cfg.size * cfg.flow_scale,
                                                   "smooth": cfg.flow_smooth * cfg.size * cfg.flow_scale},
-                                     anchors=(ref_lm, lm_px) if cfg.flow_anchor else None,
+                                     anchors=(ref_lm, lm_px, trusted) if cfg.flow_anchor else None,
                                      progress=bar)
         for j in range(n):
             for old in (out / "cache" / good[j]).glob("map-*.npy"):
