@@ -360,8 +360,7 @@ def build(scans, out, config: BuildConfig | None = None, *, attributes=None, pro
     # ---- stage 1: unwrap (cached per scan) --------------------------------------------
     t0 = time.perf_counter()
     ok_idx, keys, lm_px, recomputed = [], [], [], []
-    own = rasteriser is None and any(True for _ in scans)
-    rast = None
+    rast = rasteriser  # created on first use when not given (a fully cached re-run needs none)
     try:
         for i in bar(range(len(scans)), desc="unwrap"):
             src, name = scans[i], names[i]
@@ -387,7 +386,7 @@ def build(scans, out, config: BuildConfig | None = None, *, attributes=None, pro
                         raise InputError(mesh.source, f"has {mesh.landmarks.shape[0]} landmarks, "
                                                       f"the build needs {cfg.n_landmarks}")
                     if rast is None:
-                        rast = rasteriser or UVRasteriser()
+                        rast = UVRasteriser()
                     attrs = dict(attributes[i]) if attributes else {}
                     if "curvature" in cfg.flow_channels:
                         from mmbuild.functions import curvatures
@@ -414,7 +413,7 @@ def build(scans, out, config: BuildConfig | None = None, *, attributes=None, pro
                 failed.append({"scan": str(src.source if isinstance(src, TexturedMesh) else src),
                                "stage": "unwrap", "error": str(exc)})
     finally:
-        if own and rast is not None and rasteriser is None:
+        if rast is not None and rasteriser is None:
             rast.release()
     timings["unwrap"] = time.perf_counter() - t0
     if len(ok_idx) < 2:
