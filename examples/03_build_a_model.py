@@ -12,19 +12,14 @@ spread of the anatomical points it landed on, in mm) can be reported.
 import argparse
 from pathlib import Path
 
-import numpy as np
 
 from mmbuild import synth
-from mmbuild.metrics import correspondence_spread
+from mmbuild.metrics import synth_correspondence_error
 from mmbuild.pipeline import BuildConfig, build
 
 
 def ground_truth_error(res):
-    st = np.stack([res.extras["gt_s"], res.extras["gt_t"]], axis=-1)
-    ok = res.present & np.isfinite(st).all(-1)
-    pts = synth.evaluate(np.nan_to_num(st.reshape(-1, 2))).reshape(st.shape[:2] + (3,))
-    pts[~ok] = np.nan
-    return correspondence_spread(pts, ok)
+    return synth_correspondence_error(res.extras, res.present)
 
 
 def main(argv=None):

@@ -475,56 +475,24 @@ def load_npz(path) -> Model:
 # --------------------------------------------------------------------------------------
 
 def write_ply(path, vertices: np.ndarray, faces: np.ndarray, colors: np.ndarray | None = None) -> Path:
-    """Write a binary little-endian PLY triangle mesh (atomic).
+    """Write a binary PLY triangle mesh atomically (:func:`mmbuild.io.save_mesh_ply`).
 
     Parameters
     ----------
     path : str or path-like
     vertices : (n, 3) float
-        Stored as float32.
     faces : (m, 3) int
     colors : (n, 3) float in [0, 1], optional
-        Clipped, stored as ``uchar red, green, blue``.
+        NaN and out-of-range values are clipped, stored as ``uchar red, green, blue``.
 
     Returns
     -------
     pathlib.Path
     """
-    v = np.asarray(vertices, dtype=np.float64)
-    f = np.asarray(faces)
-    if v.ndim != 2 or v.shape[1] != 3:
-        raise InputError("vertices", f"must have shape (n, 3), got {v.shape}")
-    if f.ndim != 2 or f.shape[1] != 3 or not np.issubdtype(f.dtype, np.integer):
-        raise InputError("faces", f"must be integer with shape (m, 3), got {f.shape} {f.dtype}")
-    if f.size and (f.min() < 0 or f.max() >= v.shape[0]):
-        raise InputError("faces", f"index vertices outside 0..{v.shape[0] - 1}")
-    fields = [("x", "<f4"), ("y", "<f4"), ("z", "<f4")]
-    if colors is not None:
-        c = np.asarray(colors, dtype=np.float64)
-        if c.shape != v.shape:
-            raise InputError("colors", f"must have shape {v.shape}, got {c.shape}")
-        fields += [("red", "u1"), ("green", "u1"), ("blue", "u1")]
-    vert = np.empty(v.shape[0], dtype=fields)
-    vert["x"], vert["y"], vert["z"] = v.T
-    if colors is not None:
-        rgb = np.rint(np.clip(np.nan_to_num(c), 0.0, 1.0) * 255).astype(np.uint8)
-        vert["red"], vert["green"], vert["blue"] = rgb.T
-    face = np.empty(f.shape[0], dtype=[("n", "u1"), ("idx", "<i4", (3,))])
-    face["n"] = 3
-    face["idx"] = f
-    header = ["ply", "format binary_little_endian 1.0", "comment written by mmbuild",
-              f"element vertex {v.shape[0]}", "property float x", "property float y",
-              "property float z"]
-    if colors is not None:
-        header += ["property uchar red", "property uchar green", "property uchar blue"]
-    header += [f"element face {f.shape[0]}", "property list uchar int vertex_indices", "end_header"]
-    path = Path(path)
-    with _atomic_target(path) as tmp:
-        with open(tmp, "xb") as fh:
-            fh.write(("\n".join(header) + "\n").encode("ascii"))
-            fh.write(vert.tobytes())
-            fh.write(face.tobytes())
-    return path
+    from mmbuild.io import save_mesh_ply
+
+    c = None if colors is None else np.clip(np.nan_to_num(np.asarray(colors, dtype=np.float64)), 0.0, 1.0)
+    return Path(save_mesh_ply(path, vertices, faces, colors=c))
 
 
 def save_component_meshes(folder, model: Model, *, n_components: int = 3,

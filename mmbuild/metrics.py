@@ -14,7 +14,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["CorrespondenceError", "correspondence_spread", "principal_angles"]
+__all__ = ["CorrespondenceError", "correspondence_spread", "principal_angles", "synth_correspondence_error"]
 
 
 @dataclass(frozen=True)
@@ -79,3 +79,31 @@ def principal_angles(A: np.ndarray, B: np.ndarray) -> np.ndarray:
     qb, _ = np.linalg.qr(np.asarray(B, dtype=np.float64))
     s = np.linalg.svd(qa.T @ qb, compute_uv=False)
     return np.arccos(np.clip(s, -1.0, 1.0))
+
+
+def synth_correspondence_error(extras: dict, present: np.ndarray, *, s_key: str = "gt_s",
+                               t_key: str = "gt_t") -> CorrespondenceError:
+    """Correspondence error of a build of built-in synthetic faces (:mod:`mmbuild.synth`).
+
+    Each scan must have carried its ground-truth surface coordinates ``st`` as the
+    attributes ``s_key`` / ``t_key`` (see :func:`mmbuild.pipeline.build`'s
+    ``attributes``); the registered ``st`` of every template vertex is evaluated on the
+    mean face and the spread across scans is returned.
+
+    Parameters
+    ----------
+    extras : dict[str, (N, n) float64]
+        ``BuildResult.extras``.
+    present : (N, n) bool
+
+    Returns
+    -------
+    CorrespondenceError
+    """
+    from mmbuild.synth import evaluate
+
+    st = np.stack([extras[s_key], extras[t_key]], axis=-1)
+    ok = np.asarray(present, bool) & np.isfinite(st).all(-1)
+    pts = evaluate(np.nan_to_num(st.reshape(-1, 2))).reshape(st.shape[:2] + (3,))
+    pts[~ok] = np.nan
+    return correspondence_spread(pts, ok)

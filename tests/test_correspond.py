@@ -5,7 +5,7 @@ import pytest
 
 from mmbuild import synth
 from mmbuild.correspond import spectrum, transfer_landmarks
-from mmbuild.metrics import correspondence_spread
+from mmbuild.metrics import synth_correspondence_error
 from mmbuild.pipeline import BuildConfig, build
 
 
@@ -70,11 +70,7 @@ def test_errors_name_the_problem(faces):
 
 
 def _gt_error(res):
-    st = np.stack([res.extras["gt_s"], res.extras["gt_t"]], axis=-1)
-    ok = res.present & np.isfinite(st).all(-1)
-    pts = synth.evaluate(np.nan_to_num(st.reshape(-1, 2))).reshape(st.shape[:2] + (3,))
-    pts[~ok] = np.nan
-    return correspondence_spread(pts, ok)
+    return synth_correspondence_error(res.extras, res.present)
 
 
 def test_build_with_one_landmarked_reference(tmp_path, gl_rasteriser):

@@ -221,12 +221,12 @@ def test_component_meshes_parse_with_trimesh(tmp_path, model):
         assert np.array_equal(mesh.faces, model.faces)
         assert mesh.visual.vertex_colors.shape == (model.n_vertices, 4)
     mean = trimesh.load(folder / "mean.ply", process=False)
-    assert np.array_equal(mean.vertices, model.mean_shape.astype(np.float32))
+    assert np.array_equal(mean.vertices, model.mean_shape)  # stored as doubles (io.save_mesh_ply)
     expected = np.rint(np.clip(model.mean_color, 0, 1) * 255).astype(np.uint8)
     assert np.array_equal(mean.visual.vertex_colors[:, :3], expected)
     plus = trimesh.load(folder / "shape_pc1_plus3sd.ply", process=False)
     v, _ = model.instance([3.0])
-    assert np.array_equal(plus.vertices, v.astype(np.float32))
+    assert np.array_equal(plus.vertices, v)
 
 
 def test_failed_writes_leave_no_partial_file(tmp_path, model):

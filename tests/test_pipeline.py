@@ -7,16 +7,12 @@ import numpy as np
 import pytest
 
 from mmbuild import synth
-from mmbuild.metrics import correspondence_spread
+from mmbuild.metrics import synth_correspondence_error
 from mmbuild.pipeline import BuildConfig, build, discover_scans
 
 
 def gt_error(res):
-    st = np.stack([res.extras["gt_s"], res.extras["gt_t"]], axis=-1)
-    ok = res.present & np.isfinite(st).all(-1)
-    pts = synth.evaluate(np.nan_to_num(st.reshape(-1, 2))).reshape(st.shape[:2] + (3,))
-    pts[~ok] = np.nan
-    return correspondence_spread(pts, ok)
+    return synth_correspondence_error(res.extras, res.present)
 
 
 @pytest.fixture(scope="module")
