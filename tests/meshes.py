@@ -45,3 +45,13 @@ def uv_sphere(radius=50.0, n_phi=96, n_el=48):
         faces.append(np.stack([a, b, d], 1))
         faces.append(np.stack([a, d, c], 1))
     return v, np.concatenate(faces).astype(np.int64), P.ravel(), E.ravel()
+
+
+def grid_faces(nx, ny):
+    """Triangles of an ny x nx vertex grid (row-major), counter-clockwise in (x, y)."""
+    faces = []
+    for j in range(ny - 1):
+        for i in range(nx - 1):
+            a, b, c, d = j * nx + i, j * nx + i + 1, (j + 1) * nx + i, (j + 1) * nx + i + 1
+            faces += [[a, b, d], [a, d, c]]
+    return np.array(faces, dtype=np.int64)

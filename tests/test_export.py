@@ -8,6 +8,7 @@ import os
 
 import h5py
 import numpy as np
+from meshes import grid_faces
 import pytest
 import trimesh
 
@@ -26,12 +27,7 @@ def _grid(nx=12, ny=9):
     x, y = np.meshgrid(np.linspace(-50, 50, nx), np.linspace(-60, 60, ny))
     z = 25 * np.exp(-(x ** 2 + y ** 2) / 2000.0)
     verts = np.stack([x.ravel(), y.ravel(), z.ravel()], axis=1)
-    faces = []
-    for j in range(ny - 1):
-        for i in range(nx - 1):
-            a, b, c, d = j * nx + i, j * nx + i + 1, (j + 1) * nx + i, (j + 1) * nx + i + 1
-            faces += [[a, b, d], [a, d, c]]
-    return verts, np.array(faces, dtype=np.int64)
+    return verts, grid_faces(nx, ny)
 
 
 @pytest.fixture(scope="module")

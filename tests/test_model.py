@@ -5,6 +5,7 @@ are generated from a known low-rank model.
 """
 
 import numpy as np
+from meshes import grid_faces
 import pytest
 from scipy.linalg import subspace_angles
 from scipy.spatial.transform import Rotation
@@ -29,12 +30,7 @@ def _grid_template(nx=15, ny=10):
     x, y = np.meshgrid(np.linspace(-60, 60, nx), np.linspace(-70, 70, ny))
     z = 30 * np.exp(-(x ** 2 + y ** 2) / 2500.0) + 0.002 * x * y
     verts = np.stack([x.ravel(), y.ravel(), z.ravel()], axis=1)
-    faces = []
-    for j in range(ny - 1):
-        for i in range(nx - 1):
-            a, b, c, d = j * nx + i, j * nx + i + 1, (j + 1) * nx + i, (j + 1) * nx + i + 1
-            faces += [[a, b, d], [a, d, c]]
-    return verts, np.array(faces, dtype=np.int64)
+    return verts, grid_faces(nx, ny)
 
 
 def _low_rank(n_samples, dim, variances, *, seed, noise=0.0):
