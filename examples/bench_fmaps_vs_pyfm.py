@@ -107,19 +107,39 @@ def part_pair(n):
     p, t_p2p = timed(lambda: fm.p2p_from_fmap(C, b1.evecs, b2.evecs), 3)
     z, t_zo = timed(lambda: fm.zoomout(C, b1.evecs, b2.evecs, b2.mass, n_samples=5000))
     p0 = fm.p2p_from_fmap(C0, b1.evecs, b2.evecs)
+    py = _pyfm_pair_times(v1, f1, v2, f2)
     rows = [
-        ("eigenbasis k=60, both meshes", f"{t_eig:.2f}", ""),
-        ("HKS(30) + WKS(100), both", f"{t_desc:.2f}", ""),
-        ("pairwise_map 30x30, no orientation", f"{t_plain:.3f}",
+        ("eigenbasis k=60, both meshes", f"{t_eig:.2f}", py.get("basis", "-"), ""),
+        ("HKS(30) + WKS(100), both", f"{t_desc:.2f}", py.get("descr", "-"), ""),
+        ("pairwise_map 30x30, no orientation", f"{t_plain:.3f}", py.get("fit", "-"),
          "mean %.2f / p95 %.2f mm, correct side %.3f" % (*error(p0, v1, v2), side(p0, v1, v2))),
-        ("pairwise_map 30x30, orientation term", f"{t_orient:.3f}", ""),
-        ("p2p_from_fmap (nearest neighbours)", f"{t_p2p:.3f}",
+        ("pairwise_map 30x30, orientation term", f"{t_orient:.3f}", py.get("fit_orient", "-"), ""),
+        ("p2p_from_fmap (nearest neighbours)", f"{t_p2p:.3f}", py.get("p2p", "-"),
          "mean %.2f / p95 %.2f mm, correct side %.3f" % (*error(p, v1, v2), side(p, v1, v2))),
-        ("zoomout 30 -> 60, 5000 samples", f"{t_zo:.2f}",
+        ("zoomout 30 -> 60, 5000 samples", f"{t_zo:.2f}", "-",
          "mean %.2f / p95 %.2f mm" % error(z.p2p_21, v1, v2)),
     ]
-    table(f"1. one pair, {len(v1)} / {len(v2)} vertices (best of 3 for the fast steps)",
-          ("step", "seconds", "accuracy"), rows)
+    table(f"1. one pair, {len(v1)} / {len(v2)} vertices (best of 3 for the fast steps; pyFM: its own "
+          f"basis, WKS descriptors and solver on the same meshes)",
+          ("step", "mmbuild s", "pyFM s", "accuracy (mmbuild)"), rows)
+
+
+def _pyfm_pair_times(v1, f1, v2, f2) -> dict:
+    """pyFM's seconds for the steps of part 1 (same meshes, k = 60, 30 x 30 map); {} without pyFM."""
+    try:
+        from pyFM.functional import FunctionalMapping
+        from pyFM.mesh import TriMesh
+    except ImportError:
+        return {}
+    m1, m2 = TriMesh(v1, f1), TriMesh(v2, f2)
+    _, t_basis = timed(lambda: (m1.process(k=60, intrinsic=False), m2.process(k=60, intrinsic=False)))
+    model = FunctionalMapping(m1, m2)
+    _, t_descr = timed(lambda: model.preprocess(n_descr=100, descr_type="WKS", k_process=60))
+    _, t_fit = timed(lambda: model.fit(K=(30, 30), w_orient=0.0))
+    _, t_fit_o = timed(lambda: model.fit(K=(30, 30), w_orient=1.0))
+    _, t_p2p = timed(lambda: model.get_p2p(), 3)
+    return {"basis": f"{t_basis:.2f}", "descr": f"{t_descr:.2f}", "fit": f"{t_fit:.3f}",
+            "fit_orient": f"{t_fit_o:.3f}", "p2p": f"{t_p2p:.3f}"}
 
 
 def part_group(s, n):

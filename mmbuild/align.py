@@ -28,7 +28,7 @@ from mmbuild.flow import compose_maps, estimate_flow
 from mmbuild.tps import dense_map, fit_tps, identity_map, warp_image, warp_mask
 from mmbuild.unwrap import UVLayout, project
 
-__all__ = ["landmark_pixels", "reference_landmarks", "tps_map", "flow_feature", "FlowRound",
+__all__ = ["landmark_pixels", "map_points", "reference_landmarks", "tps_map", "feature_control_points", "flow_feature", "FlowRound",
            "anchor_map", "groupwise_flow", "warp_with_map"]
 
 log = logging.getLogger(__name__)
@@ -53,6 +53,34 @@ def landmark_pixels(placed_landmarks: np.ndarray, layout: UVLayout, size) -> np.
     return layout.uv_to_pixel(layout.to_uv(c), size)
 
 
+def map_points(map_xy: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """Where reference pixels land in a scan: ``map_xy`` sampled (bilinearly) at ``points``.
+
+    Parameters
+    ----------
+    map_xy : (H, W, 2) float32
+        Backward map, reference pixel -> scan pixel.
+    points : (p, 2) float64
+        ``(x, y)`` reference pixels.
+
+    Returns
+    -------
+    (p, 2) float64
+        ``(x, y)`` scan pixels.
+    """
+    from scipy.ndimage import map_coordinates
+
+    m = np.asarray(map_xy)
+    p = np.asarray(points, dtype=np.float64)
+    if m.ndim != 3 or m.shape[2] != 2:
+        raise ValueError(f"map_xy must have shape (H, W, 2), got {m.shape}")
+    if p.ndim != 2 or p.shape[1] != 2:
+        raise ValueError(f"points must have shape (p, 2), got {p.shape}")
+    rc = np.stack([p[:, 1], p[:, 0]])
+    return np.stack([map_coordinates(m[:, :, c].astype(np.float64), rc, order=1, mode="nearest")
+                     for c in (0, 1)], axis=1)
+
+
 def reference_landmarks(landmark_pixels_all: np.ndarray) -> np.ndarray:
     """The reference layout's landmarks: the mean over scans.
 
@@ -71,7 +99,7 @@ def reference_landmarks(landmark_pixels_all: np.ndarray) -> np.ndarray:
 
 
 def tps_map(scan_pixels: np.ndarray, ref_pixels: np.ndarray, size, *, regularisation: float = 0.0,
-            stride: int = 8) -> np.ndarray:
+            stride: int = 8, extra: tuple | None = None, extra_regularisation: float = 4.0) -> np.ndarray:
     """Dense backward map (reference pixel -> scan pixel) of the landmark TPS.
 
     Parameters
@@ -80,21 +108,94 @@ def tps_map(scan_pixels: np.ndarray, ref_pixels: np.ndarray, size, *, regularisa
     size : (int, int)
     regularisation : float
     stride : int
+    extra : (scan (q, 2), ref (q, 2)) float64, optional
+        Further control points, e.g. texture feature matches
+        (:func:`feature_control_points`). Landmarks closer than 6 px to one of them
+        (in the reference image) are left out: the matches are the finer evidence.
+    extra_regularisation : float
+        TPS smoothing λ (px²) used when ``extra`` is given, so a few wrong matches
+        bend the spline instead of folding it.
 
     Returns
     -------
     (H, W, 2) float32
     """
+    src, dst = np.asarray(ref_pixels, np.float64), np.asarray(scan_pixels, np.float64)
+    if src.shape != dst.shape or src.ndim != 2 or src.shape[1] != 2:
+        raise ValueError(f"scan_pixels and ref_pixels must both have shape (L, 2), got {dst.shape} and {src.shape}")
+    if extra is not None and len(extra[0]):
+        e_scan, e_ref = (np.asarray(a, np.float64) for a in extra)
+        if e_scan.shape != e_ref.shape or e_scan.ndim != 2 or e_scan.shape[1] != 2:
+            raise ValueError(f"extra must be two (q, 2) arrays, got {e_scan.shape} and {e_ref.shape}")
+        from scipy.spatial import cKDTree
+
+        far = cKDTree(e_ref).query(src)[0] > 6.0
+        src = np.concatenate([src[far], e_ref])
+        dst = np.concatenate([dst[far], e_scan])
+        regularisation = max(regularisation, extra_regularisation)
     try:
-        tps = fit_tps(ref_pixels, scan_pixels, regularisation=regularisation)
+        tps = fit_tps(src, dst, regularisation=regularisation)
     except ValueError as exc:
         if "coincide" not in str(exc) or regularisation > 0:
             raise
         # coincident reference landmarks (e.g. closed-mouth inner lips): a slightly smoothing
         # spline averages the scan's points there instead of failing the build
         log.warning("coincident reference landmarks: TPS with regularisation 1e-3 (%s)", exc)
-        tps = fit_tps(ref_pixels, scan_pixels, regularisation=1e-3)
+        tps = fit_tps(src, dst, regularisation=1e-3)
     return dense_map(tps, size, stride=stride)
+
+
+def feature_control_points(scan_pixels: np.ndarray, partner_pixels: np.ndarray, partner_landmarks: np.ndarray,
+                           ref_pixels: np.ndarray, *, cell: float = 8.0, mask: np.ndarray | None = None):
+    """Feature matches with a landmarked partner scan as TPS control points in the reference image.
+
+    The partner's end of each match is carried into the reference image by the
+    partner's own landmark TPS (partner pixel -> reference pixel), then the matches
+    are thinned to the one nearest the centre of each ``cell`` x ``cell`` block of
+    the reference image (thousands of SIFT matches would make the TPS solve slow
+    and add nothing a block apart).
+
+    Parameters
+    ----------
+    scan_pixels, partner_pixels : (p, 2) float64
+        Matched ``(x, y)`` positions in the scan's and the partner's UV images
+        (:class:`mmbuild.matches.FeatureMatches` ``pix_1``, ``pix_2``).
+    partner_landmarks : (L, 2) float64
+        The partner's landmark pixels.
+    ref_pixels : (L, 2) float64
+        The reference layout's landmark pixels.
+    cell : float
+        Thinning block size (px).
+    mask : (H, W) bool, optional
+        Reference pixels where control points may lie.
+
+    Returns
+    -------
+    scan : (q, 2) float64
+    ref : (q, 2) float64
+    """
+    a = np.asarray(scan_pixels, np.float64).reshape(-1, 2)
+    b = np.asarray(partner_pixels, np.float64).reshape(-1, 2)
+    if a.shape != b.shape:
+        raise ValueError(f"scan_pixels and partner_pixels must have the same shape, got {a.shape} and {b.shape}")
+    if len(a) == 0:
+        return a.copy(), b.copy()
+    to_ref = fit_tps(np.asarray(partner_landmarks, np.float64), np.asarray(ref_pixels, np.float64))
+    r = to_ref(b)
+    if mask is not None:
+        h, w = mask.shape
+        ij = np.round(r).astype(np.int64)
+        inside = (ij[:, 0] >= 0) & (ij[:, 1] >= 0) & (ij[:, 0] < w) & (ij[:, 1] < h)
+        inside[inside] = mask[ij[inside, 1], ij[inside, 0]]
+        a, r = a[inside], r[inside]
+    cells = np.floor(r / cell).astype(np.int64)
+    off = np.linalg.norm(r - (cells + 0.5) * cell, axis=1)
+    order = np.lexsort((off, cells[:, 1], cells[:, 0]))
+    c = cells[order]
+    first = np.ones(len(order), bool)
+    first[1:] = np.any(c[1:] != c[:-1], axis=1)
+    keep = order[first]
+    return a[keep], r[keep]
 
 
 def flow_feature(texture: np.ndarray | None, normals: np.ndarray | None, *,
@@ -196,12 +297,8 @@ def anchor_map(map_xy: np.ndarray, ref_pixels: np.ndarray, scan_pixels: np.ndarr
     -------
     (H, W, 2) float32
     """
-    from scipy.ndimage import map_coordinates
-
     h, w = map_xy.shape[:2]
-    rc = np.stack([ref_pixels[:, 1], ref_pixels[:, 0]])
-    at = np.stack([map_coordinates(map_xy[:, :, c], rc, order=1, mode="nearest") for c in (0, 1)], axis=1)
-    resid = at - scan_pixels
+    resid = map_points(map_xy, ref_pixels) - scan_pixels
     tps = fit_tps(ref_pixels, ref_pixels + resid, regularisation=regularisation)
     disp = dense_map(tps, (h, w)) - identity_map((h, w))
     return (map_xy - disp).astype(np.float32)
@@ -210,7 +307,8 @@ def anchor_map(map_xy: np.ndarray, ref_pixels: np.ndarray, scan_pixels: np.ndarr
 def groupwise_flow(n_scans: int, load: Callable[[int], tuple], get_map: Callable[[int], np.ndarray],
                    put_map: Callable[[int, np.ndarray], None], *, rounds: int = 3,
                    min_coverage: float = 0.5, scale: float = 1.0, flow_kwargs: dict | None = None,
-                   anchors: tuple | None = None, progress: Callable | None = None) -> list:
+                   anchors: tuple | None = None, target_scans=None, target_rounds: int | None = None,
+                   progress: Callable | None = None) -> list:
     """Groupwise optical-flow refinement of every scan's map.
 
     Parameters
@@ -232,6 +330,14 @@ def groupwise_flow(n_scans: int, load: Callable[[int], tuple], get_map: Callable
         Landmarks the maps must keep (see :func:`anchor_map`), applied after every round
         to the scans whose landmarks are ``trusted`` (hand-placed; landmarks estimated by
         functional maps are left free for the flow to correct).
+    target_scans : (N,) bool, optional
+        Scans whose warped images form the reference appearance (default: all). With
+        hand-landmarked scans among functional-map-landmarked ones, the mean of the
+        landmarked scans is a sharp, well-placed target where the mean of all is blurred
+        by the less accurate landmarks.
+    target_rounds : int, optional
+        Use ``target_scans`` for the first this many rounds only, then all scans
+        (default: every round).
     progress : callable, optional
         Wraps an iterable (e.g. a tqdm factory) for progress reporting.
 
@@ -242,10 +348,17 @@ def groupwise_flow(n_scans: int, load: Callable[[int], tuple], get_map: Callable
     flow_kwargs = dict(flow_kwargs or {})
     wrap = progress or (lambda it, **_: it)
     history = []
+    if target_scans is not None:
+        target_scans = np.asarray(target_scans, dtype=bool)
+        if target_scans.shape != (n_scans,) or not target_scans.any():
+            raise ValueError(f"target_scans must be a (n_scans,) = ({n_scans},) bool array with at least one "
+                             f"True, got shape {target_scans.shape}")
     for r in range(rounds):
         # 1. the reference: masked mean of the currently warped scans (streamed)
         acc = cnt = None
-        for i in wrap(range(n_scans), desc=f"flow {r + 1}/{rounds}: mean"):
+        use = (np.ones(n_scans, bool) if target_scans is None or (target_rounds is not None and r >= target_rounds)
+               else target_scans)
+        for i in wrap([i for i in range(n_scans) if use[i]], desc=f"flow {r + 1}/{rounds}: mean"):
             feat, mask = load(i)
             warped, wmask = warp_with_map(feat, mask, get_map(i))
             if acc is None:
@@ -253,7 +366,7 @@ def groupwise_flow(n_scans: int, load: Callable[[int], tuple], get_map: Callable
                 cnt = np.zeros(wmask.shape, np.float64)
             acc[wmask] += warped[wmask]
             cnt += wmask
-        ref_mask = cnt >= max(1.0, min_coverage * n_scans)
+        ref_mask = cnt >= max(1.0, min_coverage * int(use.sum()))
         ref = np.where(ref_mask[..., None], acc / np.maximum(cnt, 1)[..., None], 0).astype(np.float32)
         # 2. every scan's flow against the reference
         total_flow, total_res, n_px = 0.0, 0.0, 0

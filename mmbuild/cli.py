@@ -138,7 +138,7 @@ def _build_config(args):
             raise InputError(args.config, f"is not valid TOML ({exc})") from None
         opts = opts.get("build", opts)
     for key in ("projection", "size", "flow_rounds", "template_spacing", "n_components", "variance_fraction",
-                "template"):
+                "template", "feature_matches"):
         val = getattr(args, key, None)
         if val is not None:
             opts[key] = val
@@ -301,6 +301,9 @@ def build_parser() -> argparse.ArgumentParser:
                     help="template grid step in UV pixels")
     bd.add_argument("--template", type=str, default=None,
                     help="template mesh (with landmarks) whose topology the model takes")
+    bd.add_argument("--feature-matches", dest="feature_matches", action="store_true", default=None,
+                    help="SIFT feature matches with the landmarked reference as extra TPS control points "
+                         "for scans landmarked by functional maps (several scans of one person)")
     bd.add_argument("--n-components", dest="n_components", type=int, default=None)
     bd.add_argument("--variance-fraction", dest="variance_fraction", type=float, default=None)
     bd.set_defaults(func=_cmd_build)
@@ -312,7 +315,8 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--pairwise", action="store_true", help="each scan against the reference (default)")
     g.add_argument("--groupwise", action="store_true", help="cycle-consistent maps over all scans")
     co.add_argument("--orthonormal", action="store_true", help="orthonormal groupwise maps")
-    co.add_argument("--refine", action="store_true", help="ZoomOut refinement")
+    co.add_argument("--refine", action=argparse.BooleanOptionalAction, default=None,
+                    help="ZoomOut refinement (default: on)")
     co.add_argument("--k", type=int, default=30, help="functional map size")
     co.add_argument("--all", action="store_true", help="also map the other landmarked scans")
     co.set_defaults(func=_cmd_correspond)

@@ -27,7 +27,7 @@ from scipy.spatial import cKDTree
 from mmbuild.fmaps import descriptor_coefficients, groupwise_maps, p2p_from_fmap, pairwise_map, zoomout
 from mmbuild.functions import candidate_functions
 from mmbuild.laplacian import Eigenbasis, cached_eigenbasis
-from mmbuild.mesh import InputError, TexturedMesh
+from mmbuild.mesh import InputError, TexturedMesh, closest_points
 
 __all__ = ["Spectrum", "spectrum", "LandmarkTransfer", "transfer_landmarks"]
 
@@ -88,9 +88,10 @@ class LandmarkTransfer:
     Attributes
     ----------
     landmarks : (L, 3) float64
-        Positions on the scan (scan frame).
+        Positions on the scan's surface (scan frame): each reference landmark's
+        barycentric coordinates applied to the matches of its triangle's corners.
     vertex_ids : (L,) int64
-        The scan vertices they sit on.
+        The scan vertex matched to the reference vertex nearest each landmark.
     C_rs : (k, k) float64
         Functional map: functions on the scan -> functions on the reference.
     p2p_rs : (n_r,) int64
@@ -122,9 +123,10 @@ def transfer_landmarks(reference: TexturedMesh, scans: list, *, k: int = 30, k_b
     orthonormal : bool
         Groupwise maps on the product of orthogonal groups (section 3.2).
     refine : bool, optional
-        ZoomOut refinement of each map. Default: off for pairwise maps (measured on
-        synthetic faces: landmark error 3.1 -> 2.6 mm at 3-5x the cost), on for
-        groupwise maps (8.4 -> 3.1 mm: their raw maps are less accurate).
+        ZoomOut refinement of each map (default: on). Measured on synthetic faces:
+        pairwise landmark error 3.1 -> 2.6 mm at 3-5x the cost, groupwise 8.4 -> 3.1 mm
+        (their raw maps are less accurate); in a build with one landmarked reference
+        and 10 functional-map scans it lowers the model's error from 0.98 to 0.92 mm.
     zoom_step : int
         ZoomOut growth of ``k`` per iteration.
     cache_dir : path-like, optional
@@ -143,13 +145,18 @@ def transfer_landmarks(reference: TexturedMesh, scans: list, *, k: int = 30, k_b
     if orthonormal and mode != "groupwise":
         raise InputError("orthonormal", "applies to groupwise maps (use mode='groupwise')")
     if refine is None:
-        refine = mode == "groupwise"
+        refine = True
     meshes = [reference] + list(scans)
     if spectra is None:
         spectra = [spectrum(m, k=k_basis, cache_dir=cache_dir) for m in meshes]
     names, Fs = _common(spectra)
     log.info("functional maps on %d common functions", len(names))
-    _, lm_ref = cKDTree(reference.vertices).query(reference.landmarks)
+    # each reference landmark as a point on a reference triangle: carried to the scan by
+    # the barycentric mean of its corners' matches (no snapping to the nearest vertex on
+    # either mesh), projected back onto the scan's surface
+    _, lm_face, lm_bary = closest_points(reference.vertices, reference.faces, reference.landmarks)
+    lm_corners = reference.faces[lm_face]
+    lm_ref = lm_corners[np.arange(len(lm_face)), np.argmax(lm_bary, axis=1)]
     B = [s.basis for s in spectra]
 
     pairwise = [pairwise_map(B[j].evals, B[j].evecs, B[j].mass, Fs[j], B[0].evals, B[0].evecs, B[0].mass,
@@ -180,6 +187,9 @@ def transfer_landmarks(reference: TexturedMesh, scans: list, *, k: int = 30, k_b
         else:
             p2p = p2p_from_fmap(C, B[j].evecs[:, :C.shape[1]], B[0].evecs[:, :C.shape[0]])
         ids = np.asarray(p2p[lm_ref], dtype=np.int64)
-        out.append(LandmarkTransfer(landmarks=meshes[j].vertices[ids], vertex_ids=ids, C_rs=C,
+        v = meshes[j].vertices
+        mean = np.einsum("lc,lcd->ld", lm_bary, v[p2p[lm_corners]])
+        on_surface = closest_points(v, meshes[j].faces, mean)[0]
+        out.append(LandmarkTransfer(landmarks=on_surface, vertex_ids=ids, C_rs=C,
                                     p2p_rs=np.asarray(p2p, dtype=np.int64)))
     return out

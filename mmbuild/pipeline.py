@@ -34,7 +34,7 @@ from pathlib import Path
 import numpy as np
 
 from mmbuild.io import save_npy, save_npz, save_text
-from mmbuild.align import flow_feature, groupwise_flow, landmark_pixels, reference_landmarks, tps_map
+from mmbuild.align import flow_feature, groupwise_flow, landmark_pixels, map_points, reference_landmarks, tps_map
 from mmbuild.mesh import InputError, MmbuildError, TexturedMesh
 from mmbuild.placement import place
 from mmbuild.resample import Template, grid_template, resample
@@ -86,6 +86,23 @@ class BuildConfig:
         Keep every scan's landmarks fixed through the flow rounds (the flow refines
         between landmarks but cannot drift away from them: without it the flow
         drifted by ~2 mm on ICT-FaceKit identities).
+    flow_target : {"all", "landmarked"}
+        The appearance every scan flows onto: the mean of all warped scans, or, when
+        some scans got their landmarks from functional maps, the mean of the
+        hand-landmarked ones (sharp and well placed) — for ``flow_target_rounds``
+        rounds, then all.
+    flow_target_rounds : int
+    align_passes : int
+        Alignment passes: after each pass the functional-map landmarks are re-read
+        from the aligned maps (where the reference landmarks land in each scan) and
+        the TPS + flow are redone from them.
+    feature_matches : bool
+        For scans whose landmarks came from functional maps: SIFT matches in UV
+        with the landmarked reference scan, filtered by equation 9 of "Functional
+        Faces" and a 3-cycle check through the next such scan, join the landmarks as
+        TPS control points (:func:`mmbuild.align.feature_control_points`). Made for
+        several scans of one person (expressions): different people share no skin
+        detail and get few matches.
     template_spacing : float
         Template grid step in UV pixels.
     template_coverage : float
@@ -109,7 +126,7 @@ class BuildConfig:
     correspond_orthonormal : bool
         Orthonormal groupwise maps.
     correspond_refine : bool or None
-        ZoomOut refinement of the maps (default: for groupwise maps only).
+        ZoomOut refinement of the maps (default: on).
     """
 
     projection: str = "cylindrical"
@@ -125,6 +142,10 @@ class BuildConfig:
     flow_max: float = 0.012
     flow_smooth: float = 0.02
     flow_anchor: bool = True
+    flow_target: str = "landmarked"
+    flow_target_rounds: int = 1
+    align_passes: int = 2
+    feature_matches: bool = False
     template_spacing: float = 4.0
     template_coverage: float = 0.9
     template: str | None = None
@@ -148,6 +169,8 @@ class BuildConfig:
             raise InputError("flow_scale", f"must be in (0, 1], got {self.flow_scale}")
         if self.correspond not in ("pairwise", "groupwise", "off"):
             raise InputError("correspond", f"must be 'pairwise', 'groupwise' or 'off', got {self.correspond!r}")
+        if self.flow_target not in ("all", "landmarked"):
+            raise InputError("flow_target", f"must be 'all' or 'landmarked', got {self.flow_target!r}")
         if self.gpa not in ("similarity", "rigid", "none"):
             raise InputError("gpa", f"must be 'similarity', 'rigid' or 'none', got {self.gpa!r}")
         object.__setattr__(self, "flow_channels", tuple(self.flow_channels))
@@ -171,7 +194,8 @@ class BuildConfig:
 
     def align_key(self) -> dict:
         keys = ("tps_regularisation", "tps_stride", "flow", "flow_rounds", "flow_scale", "flow_method",
-                "flow_preset", "flow_channels", "flow_max", "flow_smooth", "flow_anchor")
+                "flow_preset", "flow_channels", "flow_max", "flow_smooth", "flow_anchor", "flow_target",
+                "flow_target_rounds", "align_passes", "feature_matches")
         return {k: self.to_dict()[k] for k in keys}
 
 
@@ -443,24 +467,41 @@ def build(scans, out, config: BuildConfig | None = None, *, attributes=None, pro
 
     history = []
     if not all(map_file(nm).exists() for nm in good):
-        work = {}
-        for j in bar(range(n), desc="tps"):
-            m = tps_map(lm_px[j], ref_lm, size, regularisation=cfg.tps_regularisation, stride=cfg.tps_stride)
-            work[j] = out / "cache" / good[j] / "map-work.npy"
-            save_npy(work[j], m)
-        if cfg.flow and cfg.flow_rounds > 0:
+        extra = {}
+        if cfg.feature_matches and trusted.any() and not trusted.all():
+            extra = _feature_control_points(scans, [ok_idx[j] for j in range(n)], good, trusted, lm_px, ref_lm,
+                                            transferred, layout, size, out, cfg, bar, rasteriser)
+        work = {j: out / "cache" / good[j] / "map-work.npy" for j in range(n)}
+        lm_cur = lm_px.copy()
+        # more passes only help scans whose landmarks came from functional maps
+        passes = cfg.align_passes if cfg.flow and cfg.flow_rounds > 0 and not trusted.all() else 1
+        for p in range(passes):
+            for j in bar(range(n), desc="tps" if passes == 1 else f"tps {p + 1}/{passes}"):
+                m = tps_map(lm_cur[j], ref_lm, size, regularisation=cfg.tps_regularisation, stride=cfg.tps_stride,
+                            extra=extra.get(j))
+                save_npy(work[j], m)
+            if not (cfg.flow and cfg.flow_rounds > 0):
+                break
+
             def load(j):
                 im = uv(j)
                 return flow_feature(im.texture, im.normals, channels=cfg.flow_channels,
                                     curvature=im.extras.get("_mean_curvature")), im.mask
 
-            history = groupwise_flow(n, load, lambda j: np.load(work[j], allow_pickle=False),
-                                     lambda j, m: save_npy(work[j], m), rounds=cfg.flow_rounds,
-                                     scale=cfg.flow_scale, flow_kwargs={"method": cfg.flow_method, "preset": cfg.flow_preset,
-                                                  "max_flow_px": cfg.flow_max * cfg.size * cfg.flow_scale,
-                                                  "smooth": cfg.flow_smooth * cfg.size * cfg.flow_scale},
-                                     anchors=(ref_lm, lm_px, trusted) if cfg.flow_anchor else None,
-                                     progress=bar)
+            history += groupwise_flow(n, load, lambda j: np.load(work[j], allow_pickle=False),
+                                      lambda j, m: save_npy(work[j], m), rounds=cfg.flow_rounds,
+                                      scale=cfg.flow_scale, flow_kwargs={"method": cfg.flow_method, "preset": cfg.flow_preset,
+                                                   "max_flow_px": cfg.flow_max * cfg.size * cfg.flow_scale,
+                                                   "smooth": cfg.flow_smooth * cfg.size * cfg.flow_scale},
+                                      anchors=(ref_lm, lm_cur, trusted) if cfg.flow_anchor else None,
+                                      target_scans=trusted if cfg.flow_target == "landmarked" and trusted.any()
+                                      else None, target_rounds=cfg.flow_target_rounds,
+                                      progress=bar)
+            if p + 1 < passes:
+                # functional-map landmarks re-read from the aligned maps: where the
+                # reference landmarks land in each scan after the flow
+                for j in np.flatnonzero(~trusted):
+                    lm_cur[j] = map_points(np.load(work[j], allow_pickle=False), ref_lm)
         for j in range(n):
             for old in (out / "cache" / good[j]).glob("map-*.npy"):
                 if old != work[j]:
@@ -578,7 +619,8 @@ def _correspond_stage(scans, names, out: Path, cfg: BuildConfig, bar, failed: li
     r = refs[0]
     ref_mesh = scans[r] if isinstance(scans[r], TexturedMesh) else load_mesh(scans[r])
     ckey = {"ref": _source_key(scans[r]), "mode": cfg.correspond, "k": cfg.correspond_k,
-            "ortho": cfg.correspond_orthonormal, "refine": cfg.correspond_refine, "v": _CACHE_VERSION}
+            "ortho": cfg.correspond_orthonormal, "refine": cfg.correspond_refine, "v": _CACHE_VERSION,
+            "landmarks": "barycentric"}
     result, todo = {}, []
     for i in need:
         f = out / "cache" / "correspond" / f"{names[i]}.landmarks.npy"
@@ -623,10 +665,85 @@ def _correspond_stage(scans, names, out: Path, cfg: BuildConfig, bar, failed: li
     for (i, f, kf, key), tr in zip(ok, transfers):
         f.parent.mkdir(parents=True, exist_ok=True)
         save_npy(f, tr.landmarks)
+        save_npy(f.with_name(f"{names[i]}.C_rs.npy"), tr.C_rs)
         save_text(kf, key)
         result[names[i]] = tr.landmarks
     log.info("functional-map landmarks for %d scan(s) from reference %s", len(ok), names[r])
     return result, bad
+
+
+def _feature_control_points(scans, idx, good, trusted, lm_px, ref_lm, transferred, layout, size, out: Path,
+                            cfg: BuildConfig, bar, rasteriser) -> dict:
+    """SIFT matches of each functional-map-landmarked scan with the landmarked reference scan
+    as TPS control points (see ``BuildConfig.feature_matches``).
+
+    Returns
+    -------
+    dict[int, (scan (q, 2), ref (q, 2))]
+        Keyed by position in ``good``.
+    """
+    from mmbuild.align import feature_control_points
+    from mmbuild.io import load_mesh
+    from mmbuild.laplacian import cached_eigenbasis
+    from mmbuild.matches import reliable_matches, three_cycle_filter
+    from mmbuild.rasterise import UVRasteriser
+
+    r = int(np.flatnonzero(trusted)[0])
+    free = [j for j in range(len(good)) if not trusted[j]]
+    rast = rasteriser or UVRasteriser()
+    cache_dir = out / "cache" / "eigenbasis"
+
+    def scan(j):
+        src = scans[idx[j]]
+        mesh = src if isinstance(src, TexturedMesh) else load_mesh(src, landmarks=good[j] not in transferred)
+        if good[j] in transferred:
+            mesh = mesh.replace(landmarks=transferred[good[j]])
+        images = unwrap_scan(mesh.replace(name=good[j]), projection=cfg.projection, size=size, layout=layout,
+                             rasteriser=rast)
+        return mesh.replace(name=good[j]), images, cached_eigenbasis(mesh.vertices, mesh.faces, cache_dir=cache_dir)
+
+    def c_rs(j):
+        return np.load(out / "cache" / "correspond" / f"{good[j]}.C_rs.npy", allow_pickle=False)
+
+    result, to_ref = {}, {}
+    try:
+        ref = scan(r)
+        loaded = {}
+
+        def get(j):
+            if j not in loaded:
+                loaded.clear()  # at most two scans' images besides the reference
+                loaded[j] = scan(j)
+            return loaded[j]
+
+        def matches_to_ref(j):
+            if j not in to_ref:
+                to_ref[j] = reliable_matches(*get(j), *ref, c_rs(j))
+            return to_ref[j]
+
+        for pos, j in enumerate(bar(free, desc="feature matches")):
+            try:
+                m_sr = matches_to_ref(j)
+                if len(free) > 1:
+                    # 3-cycle through the next functional-map scan t: s -> t, t -> r, s -> r
+                    t = free[(pos + 1) % len(free)]
+                    C_ts = np.linalg.lstsq(c_rs(t), c_rs(j), rcond=None)[0]
+                    s_imgs = get(j)
+                    m_tr = matches_to_ref(t)
+                    m_st = reliable_matches(*s_imgs, *get(t), C_ts)
+                    keep = three_cycle_filter(m_st, m_tr, m_sr, vertices_3=ref[0].vertices, tol=2.0).keep_13
+                    m_sr = m_sr.select(keep)
+                pts = feature_control_points(m_sr.pix_1, m_sr.pix_2, lm_px[r], ref_lm)
+                log.info("%s: %d feature matches with %s (3-cycle checked) -> %d control points", good[j],
+                         len(m_sr), good[r], len(pts[0]))
+                if len(pts[0]) >= 3:
+                    result[j] = pts
+            except (MmbuildError, ValueError, OSError, np.linalg.LinAlgError) as exc:
+                log.warning("%s: no feature matches (%s); landmarks only", good[j], exc)
+    finally:
+        if rasteriser is None:
+            rast.release()
+    return result
 
 
 def template_from_mesh(path, layout: UVLayout, ref_lm: np.ndarray, size) -> Template:

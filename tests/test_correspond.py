@@ -88,11 +88,40 @@ def test_build_with_one_landmarked_reference(tmp_path, gl_rasteriser):
         out[unl] = _gt_error(res)
     print(f"\nbuild, landmarked: {out[False].mean:.3f} mm; 1 landmarked + {len(faces) - 1} functional-map: "
           f"{out[True].mean:.3f} mm (ratio {out[True].mean / out[False].mean:.2f})")
-    # measured 1.29 vs 0.57 mm (2.3x) with the default landmark-anchored flow; 0.97 vs 0.70 mm
-    # (1.4x) with the earlier unanchored curvature flow, which was worse on ICT identities
-    assert out[True].mean < 1.5 and out[True].mean < 2.6 * out[False].mean
+    # measured 0.922 vs 0.570 mm (1.62x): ZoomOut-refined maps, barycentric landmark transfer,
+    # a first flow round onto the landmarked scan and a second pass from the re-read landmarks
+    # (1.29 mm = 2.3x with one pass of flow onto the mean of all scans)
+    assert out[True].mean < 1.0 and out[True].mean < 1.75 * out[False].mean
     # the transferred landmarks are cached: a re-run recomputes nothing
     scans = [f.mesh.replace(name=f"f{i}", landmarks=f.mesh.landmarks if i == 0 else None)
              for i, f in enumerate(faces)]
     again = build(scans, tmp_path / "uTrue", cfg, attributes=truth, rasteriser=gl_rasteriser)
     assert again.recomputed == [] and again.timings["correspond"] < 5.0
+
+
+def test_feature_matches_sharpen_a_build_of_one_person(tmp_path, gl_rasteriser, caplog):
+    """One person in six expressions, only the neutral scan landmarked: SIFT matches with it
+    (equation 9 + 3-cycle filtered) join the functional-map landmarks as TPS control points."""
+    import logging
+
+    rng = np.random.default_rng(7)
+    identity = rng.standard_normal(8)
+    faces = [synth.make_face(identity=identity, expression=None if i == 0 else synth.random_expression(rng),
+                             n_vertices=9000, seed=20 + i, pose="random", name=f"e{i}") for i in range(6)]
+    truth = [{"gt_s": f.st[:, 0], "gt_t": f.st[:, 1]} for f in faces]
+    err = {}
+    for name, unl, fm in (("landmarked", False, False), ("fmaps", True, False), ("fmaps+matches", True, True)):
+        scans = [f.mesh.replace(name=f"e{i}", landmarks=f.mesh.landmarks if (i == 0 or not unl) else None)
+                 for i, f in enumerate(faces)]
+        cfg = BuildConfig(size=512, template_spacing=2.0, feature_matches=fm)
+        with caplog.at_level(logging.INFO, logger="mmbuild.pipeline"):
+            res = build(scans, tmp_path / name, cfg, attributes=truth, rasteriser=gl_rasteriser)
+        assert not res.failed
+        err[name] = _gt_error(res).mean
+    counts = [int(r.getMessage().split("->")[1].split()[0]) for r in caplog.records
+              if "control points" in r.getMessage()]
+    print("\none person, 6 expressions: " + ", ".join(f"{k} {v:.3f} mm" for k, v in err.items())
+          + f"; control points per scan {counts}")
+    # measured 0.743 / 0.694 / 0.533 mm; 64-425 control points per scan
+    assert len(counts) == 5 and min(counts) >= 30
+    assert err["fmaps+matches"] < 0.85 * err["fmaps"] and err["fmaps+matches"] < err["landmarked"]

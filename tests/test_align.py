@@ -1,0 +1,107 @@
+"""UV alignment pieces (mmbuild.align): map sampling, TPS with feature control points,
+groupwise flow onto the landmarked scans."""
+
+import cv2
+import numpy as np
+import pytest
+
+from mmbuild.align import feature_control_points, groupwise_flow, map_points, tps_map
+from mmbuild.tps import identity_map
+
+
+def affine_map(size, A, t):
+    """Backward map x -> A x + t on an (H, W) grid."""
+    m = identity_map(size).astype(np.float64)
+    return (m @ np.asarray(A).T + t).astype(np.float32)
+
+
+def test_map_points_is_exact_on_affine_maps():
+    A, t = np.array([[1.02, 0.05], [-0.03, 0.97]]), np.array([3.5, -2.25])
+    m = affine_map((64, 80), A, t)
+    pts = np.random.default_rng(0).uniform([0, 0], [79, 63], (50, 2))
+    assert np.allclose(map_points(m, pts), pts @ A.T + t, atol=1e-3)
+    with pytest.raises(ValueError, match=r"points must have shape \(p, 2\)"):
+        map_points(m, pts[:, :1])
+    with pytest.raises(ValueError, match=r"map_xy must have shape \(H, W, 2\)"):
+        map_points(m[:, :, 0], pts)
+
+
+def warp(p):
+    """A smooth non-linear warp (px), the ground truth of the TPS tests."""
+    x, y = p[:, 0], p[:, 1]
+    return np.stack([x + 4.0 * np.sin(x / 25.0) * np.cos(y / 30.0), y + 3.0 * np.sin(y / 20.0 + x / 40.0)], 1)
+
+
+def test_extra_control_points_refine_the_landmark_tps():
+    size = (160, 160)
+    rng = np.random.default_rng(1)
+    ref_lm = rng.uniform(20, 140, (12, 2))
+    feats = rng.uniform(10, 150, (300, 2))
+    grid = np.stack(np.meshgrid(np.arange(15, 145, 5.0), np.arange(15, 145, 5.0)), -1).reshape(-1, 2)
+    only_lm = map_points(tps_map(warp(ref_lm), ref_lm, size), grid)
+    both = map_points(tps_map(warp(ref_lm), ref_lm, size, extra=(warp(feats), feats)), grid)
+    e_lm = np.linalg.norm(only_lm - warp(grid), axis=1).mean()
+    e_both = np.linalg.norm(both - warp(grid), axis=1).mean()
+    assert e_both < 0.1 and e_both < 0.1 * e_lm
+    # a wrong landmark next to correct feature points is outvoted (left out within 6 px)
+    bad = warp(ref_lm)
+    bad[0] += [15.0, 0.0]
+    feats2 = np.concatenate([feats, ref_lm[:1] + [2.0, 1.0]])
+    near = map_points(tps_map(bad, ref_lm, size, extra=(warp(feats2), feats2)), ref_lm[:1])
+    assert np.linalg.norm(near - warp(ref_lm[:1])) < 0.5
+    with pytest.raises(ValueError, match="extra must be two"):
+        tps_map(warp(ref_lm), ref_lm, size, extra=(feats, feats[:, :1]))
+
+
+def test_feature_control_points_carry_the_partner_into_the_reference():
+    rng = np.random.default_rng(2)
+    ref_lm = rng.uniform(20, 200, (20, 2))
+    A, t = np.array([[0.95, 0.04], [-0.02, 1.03]]), np.array([-4.0, 6.0])
+    partner_lm = ref_lm @ A.T + t                 # the partner's layout: an affine of the reference's
+    ref_pts = rng.uniform(0, 220, (2000, 2))
+    partner_px = ref_pts @ A.T + t
+    scan_px = ref_pts + [1.5, -0.5]
+    s, r = feature_control_points(scan_px, partner_px, partner_lm, ref_lm, cell=10.0)
+    # one match per 10 px block, each carried exactly onto its reference position
+    blocks = np.floor(r / 10.0).astype(int)
+    assert len(np.unique(blocks, axis=0)) == len(r) and 0.8 * 22 * 22 < len(r) <= 23 * 23
+    assert np.allclose(s - r, [1.5, -0.5], atol=1e-6)
+    # a reference mask keeps only points inside it
+    mask = np.zeros((230, 230), bool)
+    mask[:, :100] = True
+    _, rm = feature_control_points(scan_px, partner_px, partner_lm, ref_lm, cell=10.0, mask=mask)
+    assert len(rm) > 0 and (rm[:, 0] < 100.5).all()
+    with pytest.raises(ValueError, match="same shape"):
+        feature_control_points(scan_px[:5], partner_px[:4], partner_lm, ref_lm)
+
+
+def pattern(size, seed):
+    rng = np.random.default_rng(seed)
+    p = cv2.GaussianBlur(rng.random(size).astype(np.float32), (0, 0), 3.0)
+    p = (p - p.min()) / (p.max() - p.min())
+    return p[..., None]
+
+
+@pytest.mark.parametrize("target", ["landmarked", "all"])
+def test_groupwise_flow_onto_the_landmarked_scans(target):
+    """Scan 1 is scan 0's pattern moved by d. Flowing onto scan 0 alone (the landmarked one)
+    leaves scan 0's map alone and moves scan 1's by d; onto the mean of both, they meet halfway."""
+    size = (128, 128)
+    base = pattern((160, 160), 0)
+    d = np.array([3.0, -2.0])
+    feats = [base[16:144, 16:144], np.roll(base, (int(d[1]), int(d[0])), axis=(0, 1))[16:144, 16:144]]
+    maps = {0: identity_map(size), 1: identity_map(size)}
+    mask = np.ones(size, bool)
+    groupwise_flow(2, lambda i: (feats[i], mask), lambda i: maps[i], maps.__setitem__, rounds=3,
+                   target_scans=np.array([True, False]) if target == "landmarked" else None)
+    inner = (slice(20, 108), slice(20, 108))
+    shift = [(maps[i] - identity_map(size))[inner].reshape(-1, 2).mean(0) for i in (0, 1)]
+    if target == "landmarked":
+        assert np.allclose(shift[0], 0, atol=0.1) and np.allclose(shift[1], d, atol=0.3)
+    else:
+        assert np.allclose(shift[1] - shift[0], d, atol=0.3) and np.linalg.norm(shift[0]) > 0.8
+
+
+def test_groupwise_flow_target_scans_are_checked():
+    with pytest.raises(ValueError, match=r"target_scans must be a \(n_scans,\) = \(2,\) bool"):
+        groupwise_flow(2, None, None, None, target_scans=np.array([False, False]))
