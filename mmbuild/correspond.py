@@ -22,7 +22,6 @@ import logging
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.spatial import cKDTree
 
 from mmbuild.fmaps import descriptor_coefficients, groupwise_maps, p2p_from_fmap, pairwise_map, zoomout
 from mmbuild.functions import candidate_functions
@@ -32,6 +31,10 @@ from mmbuild.mesh import InputError, TexturedMesh, closest_points
 __all__ = ["Spectrum", "spectrum", "LandmarkTransfer", "transfer_landmarks"]
 
 log = logging.getLogger(__name__)
+
+#: Pull of the groupwise maps towards the orientation-aware pairwise maps (see
+#: :func:`mmbuild.fmaps.groupwise_maps` ``maps_prior``).
+GROUP_MAPS_WEIGHT = 0.01
 
 
 @dataclass(frozen=True, eq=False)
@@ -165,7 +168,10 @@ def transfer_landmarks(reference: TexturedMesh, scans: list, *, k: int = 30, k_b
     if mode == "groupwise":
         # The groupwise objective has no orientation term, and face descriptors are
         # symmetric: break the left/right symmetry with the reference's lateral coordinate
-        # (from its landmarks), carried to every scan by its orientation-aware pairwise map.
+        # (from its landmarks), carried to every scan by its orientation-aware pairwise map,
+        # and keep the latent maps near those pairwise maps (without that pull, measured on
+        # 4 synthetic faces: 9.7 mm mean landmark error, 30 of 176 lateral landmarks on the
+        # wrong side; with it 2.6 mm, none).
         from mmbuild.placement import place
 
         x_ref = place(reference).apply(reference.vertices)[:, 0]
@@ -174,7 +180,9 @@ def transfer_landmarks(reference: TexturedMesh, scans: list, *, k: int = 30, k_b
         lateral = [x_ref] + [B[j].evecs[:, :k] @ (pairwise[j - 1].T @ a_ref) for j in range(1, len(meshes))]
         Fs_g = [np.column_stack([F] + [x] * 4) for F, x in zip(Fs, lateral)]
         coefs = [descriptor_coefficients(b.evecs, b.mass, F, k=k) for b, F in zip(B, Fs_g)]
-        maps = groupwise_maps([b.evals for b in B], coefs, k=k, orthonormal=orthonormal, reference=0)
+        prior = np.stack([np.eye(k)] + [C[:k, :k] for C in pairwise])
+        maps = groupwise_maps([b.evals for b in B], coefs, k=k, orthonormal=orthonormal, reference=0,
+                              maps_prior=prior, maps_weight=GROUP_MAPS_WEIGHT)
         C_list = [maps.C(0, j) for j in range(1, len(meshes))]
     else:
         C_list = pairwise

@@ -854,7 +854,7 @@ def _rtr(obj, T0, ref, *, max_iter, gtol, ftol):
 def groupwise_maps(evals: Sequence[np.ndarray], coefs: Sequence[np.ndarray], *, k: int = 30,
                    orthonormal: bool = False, alpha: float = 1.0, reference: int = 0,
                    init: str = "unconstrained", prior: float = 1e-2, max_iter: int = 200,
-                   gtol: float = 1e-4, ftol: float = 1e-10,
+                   gtol: float = 1e-4, ftol: float = 1e-10, maps_prior=None, maps_weight: float = 0.1,
                    blas_threads: int | None = DEFAULT_BLAS_THREADS) -> GroupwiseMaps:
     """Cycle-consistent functional maps between all shapes of a collection (section 3).
 
@@ -926,6 +926,16 @@ def groupwise_maps(evals: Sequence[np.ndarray], coefs: Sequence[np.ndarray], *, 
     ftol : float
         ... or when the relative decrease of the objective stays below ``ftol`` for 3
         accepted steps.
+    maps_prior : (s, k, k) float64, optional
+        Maps each latent map should stay near, ``maps_prior[j]`` ~ ``C_ref,j`` (functions
+        on ``j`` -> functions on the reference; ``maps_prior[reference]`` is ignored), e.g.
+        orientation-aware pairwise maps (:func:`pairwise_map`): the groupwise objective
+        has no orientation term, and on bilaterally symmetric faces its exact minimiser
+        can mix left and right. Replaces the orthogonal pull of ``prior`` with
+        ``maps_weight (s - 1) sum_j ||T_j - maps_prior[j]||^2``; the orthonormal variant
+        starts from the nearest orthogonal matrices of that solution.
+    maps_weight : float
+        Weight of ``maps_prior``.
     blas_threads : int or None
         BLAS threads while solving (see :data:`DEFAULT_BLAS_THREADS`).
 
@@ -942,19 +952,37 @@ def groupwise_maps(evals: Sequence[np.ndarray], coefs: Sequence[np.ndarray], *, 
     if init not in ("unconstrained", "identity", "all_references"):
         raise InputError("init", f'must be "unconstrained", "identity" or "all_references", got {init!r}')
     prior = _weight("prior", prior)
+    R = None
+    if maps_prior is not None:
+        R = np.asarray(maps_prior, dtype=np.float64)
+        if R.shape[0] != s or R.ndim != 3 or R.shape[1] < k or R.shape[2] < k:
+            raise InputError("maps_prior", f"must have shape ({s}, >= {k}, >= {k}), got {R.shape}")
+        R = R[:, :k, :k]
+        maps_weight = _weight("maps_weight", maps_weight)
     t0 = time.perf_counter()
     with _blas(blas_threads):
-        out = _groupwise(lam, A, S, alpha, reference, orthonormal, init, prior, max_iter, gtol, ftol)
+        out = _groupwise(lam, A, S, alpha, reference, orthonormal, init, prior, max_iter, gtol, ftol,
+                         R, maps_weight)
     log.debug("groupwise_maps: %d shapes, k=%d, %s, %d iterations, %.3f s", s, k,
               "orthonormal" if orthonormal else "unconstrained", out.n_iter, time.perf_counter() - t0)
     return out
 
 
-def _groupwise(lam, A, S, alpha, reference, orthonormal, init, prior, max_iter, gtol, ftol):
+def _groupwise(lam, A, S, alpha, reference, orthonormal, init, prior, max_iter, gtol, ftol, R=None, w_R=0.0):
     s, k = lam.shape
     obj = _GroupObjective(lam, S, alpha)
+    if R is not None:
+        R = R.copy()
+        R[reference] = np.eye(k)
+
+    def unconstrained(ref):
+        if R is None:
+            return _solve_unconstrained(lam, S, alpha, ref, prior)
+        # the prior in the gauge of reference ``ref``: C_ref,j = C_ref,0 C_0,j
+        return _solve_latent(lam, S, alpha, ref, w_R, np.linalg.inv(R[ref])[None] @ R)
+
     if not orthonormal:
-        T = _solve_unconstrained(lam, S, alpha, reference, prior)
+        T = unconstrained(reference)
         T_inv = np.linalg.inv(T)
         e = obj.energy(T, T_inv)
         return GroupwiseMaps(T, T_inv, int(reference), False, e, (e,), 0, 0.0, True)
@@ -965,7 +993,7 @@ def _groupwise(lam, A, S, alpha, reference, orthonormal, init, prior, max_iter, 
         if init == "identity":
             T0 = np.broadcast_to(np.eye(k), (s, k, k)).copy()
         else:
-            T0 = nearest_orthogonal(_solve_unconstrained(lam, S, alpha, r, prior))
+            T0 = nearest_orthogonal(unconstrained(r))
         T0 = _regauge(T0, reference)
         T, hist, it, gn, conv = _rtr(fast, T0, reference, max_iter=max_iter, gtol=gtol, ftol=ftol)
         log.debug("groupwise_maps: init ref %d: %.6g -> %.6g in %d iterations", r, hist[0], hist[-1], it)

@@ -32,9 +32,9 @@ def test_groupwise_transfer_has_no_flip(faces, spectra, orthonormal):
     ref = faces[0].mesh
     scans = [f.mesh.replace(landmarks=None) for f in faces[1:]]
     res = transfer_landmarks(ref, scans, spectra=spectra, mode="groupwise", orthonormal=orthonormal)
-    # a flipped map would put about all lateral landmarks on the wrong side; the unconstrained
-    # groupwise maps are less accurate, and a few landmarks near the midline may cross it
-    check_transfer(res, faces, bound=5.0 if orthonormal else 12.0, wrong_side=0.0 if orthonormal else 0.05)
+    # a flipped map would put about all lateral landmarks on the wrong side (held near the
+    # orientation-aware pairwise maps, the groupwise maps are as accurate as they are)
+    check_transfer(res, faces)
 
 
 def check_transfer(res, faces, bound=4.5, wrong_side=0.0):

@@ -302,6 +302,31 @@ def test_groupwise_recovers_exact_consistent_maps():
         assert abs(G.energy) < 1e-10
 
 
+def test_groupwise_maps_prior_resolves_what_descriptors_leave_open():
+    """No descriptor excites basis function 7, whose sign differs between shapes (like the
+    left/right symmetry of faces): equation 8 cannot tell the sign; a prior of noisy
+    pairwise maps can, and the maps stay cycle-consistent."""
+    rng = np.random.default_rng(1)
+    lam = np.linspace(0.0, 1.0, 8)
+    k, t, s = lam.size, 30, 4
+    P = [np.eye(k)] + [np.diag(np.r_[np.ones(7), -1.0]) if i % 2 else np.eye(k) for i in range(1, s)]
+    A0 = rng.standard_normal((k, t))
+    A0[7] = 0.0
+    coefs = [p @ A0 for p in P]
+    prior = np.stack([P[0] @ p.T for p in P])                 # C_0j = P_0 P_j^T
+    prior = prior + 0.05 * rng.standard_normal(prior.shape)
+    for orth in (False, True):
+        plain = fm.groupwise_maps([lam] * s, coefs, k=k, orthonormal=orth)
+        G = fm.groupwise_maps([lam] * s, coefs, k=k, orthonormal=orth, maps_prior=prior, maps_weight=0.1)
+        assert abs(plain.C(0, 1)[7, 7] - (-1.0)) > 0.5          # left open without the prior
+        for i in range(s):
+            for j in range(s):
+                assert np.abs(G.C(i, j) - P[i] @ P[j].T).max() < 0.1
+        assert _cycle_error(G) < 1e-8
+    with pytest.raises(ValueError, match=r"maps_prior: must have shape \(4, >= 8, >= 8\)"):
+        fm.groupwise_maps([lam] * s, coefs, k=k, maps_prior=prior[:3])
+
+
 def test_groupwise_cycles_are_identity(group):
     evals = [g.b.evals for g in group]
     coefs = [fm.descriptor_coefficients(g.b.evecs, g.b.mass, g.F) for g in group]

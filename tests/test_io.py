@@ -296,7 +296,7 @@ def ply_binary(path, endian, v, faces, extra_vertex=None):
     """Hand-written binary PLY; ``faces`` may be ragged (list of lists)."""
     e = "<" if endian == "little" else ">"
     names = ["x", "y", "z"] + ([] if extra_vertex is None else list(extra_vertex))
-    head = [f"ply", f"format binary_{endian}_endian 1.0", f"element vertex {len(v)}"]
+    head = ["ply", f"format binary_{endian}_endian 1.0", f"element vertex {len(v)}"]
     head += [f"property double {n}" for n in names]
     head += [f"element face {len(faces)}", "property list uchar int vertex_indices", "end_header"]
     body = b""
