@@ -109,7 +109,8 @@ class LandmarkTransfer:
 
 def transfer_landmarks(reference: TexturedMesh, scans: list, *, k: int = 30, k_basis: int = 60,
                        mode: str = "pairwise", orthonormal: bool = False, refine: bool | None = None,
-                       zoom_step: int = 5, cache_dir=None, spectra: list | None = None) -> list:
+                       zoom_step: int = 5, zoom_samples: int | None = 10000, cache_dir=None,
+                       spectra: list | None = None) -> list:
     """Carry the reference's landmarks to scans without landmarks.
 
     Parameters
@@ -132,6 +133,9 @@ def transfer_landmarks(reference: TexturedMesh, scans: list, *, k: int = 30, k_b
         and 10 functional-map scans it lowers the model's error from 0.98 to 0.92 mm.
     zoom_step : int
         ZoomOut growth of ``k`` per iteration.
+    zoom_samples : int or None
+        ZoomOut iterates on this many random vertices of each larger mesh (the final
+        point map is dense); ``None``: all vertices.
     cache_dir : path-like, optional
     spectra : list of Spectrum, optional
         Precomputed, ``[reference] + scans`` in order.
@@ -189,8 +193,10 @@ def transfer_landmarks(reference: TexturedMesh, scans: list, *, k: int = 30, k_b
     out = []
     for j, C in enumerate(C_list, start=1):
         if refine:
-            r = zoomout(C, B[j].evecs, B[0].evecs, B[0].mass, step=zoom_step, k_final=min(k_basis, B[j].evecs.shape[1],
-                                                                          B[0].evecs.shape[1]))
+            big = zoom_samples is not None and max(len(B[j].evecs), len(B[0].evecs)) > zoom_samples
+            r = zoomout(C, B[j].evecs, B[0].evecs, B[0].mass, step=zoom_step,
+                        k_final=min(k_basis, B[j].evecs.shape[1], B[0].evecs.shape[1]),
+                        n_samples=zoom_samples if big else None)
             C, p2p = r.C_21, r.p2p_21
         else:
             p2p = p2p_from_fmap(C, B[j].evecs[:, :C.shape[1]], B[0].evecs[:, :C.shape[0]])
