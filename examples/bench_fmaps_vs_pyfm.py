@@ -134,7 +134,7 @@ def _pyfm_pair_times(v1, f1, v2, f2) -> dict:
     m1, m2 = TriMesh(v1, f1), TriMesh(v2, f2)
     _, t_basis = timed(lambda: (m1.process(k=60, intrinsic=False), m2.process(k=60, intrinsic=False)))
     model = FunctionalMapping(m1, m2)
-    _, t_descr = timed(lambda: model.preprocess(n_descr=100, descr_type="WKS", k_process=60))
+    _, t_descr = timed(lambda: model.preprocess(n_descr=100, descr_type="WKS", k_process=60, k_descr=60))
     _, t_fit = timed(lambda: model.fit(K=(30, 30), w_orient=0.0))
     _, t_fit_o = timed(lambda: model.fit(K=(30, 30), w_orient=1.0))
     _, t_p2p = timed(lambda: model.get_p2p(), 3)
