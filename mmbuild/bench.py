@@ -100,8 +100,55 @@ def _alignment_rows(rows, base, size, repeats):
          _median_time(lambda: resample(m, tmpl, imgs, mask=ims[1].mask), repeats), base)
 
 
+def _correspond_rows(rows, base, n_vertices, repeats):
+    """Functional-map stages on two synthetic faces (and pyFM's, when it is installed)."""
+    from mmbuild.correspond import spectrum, transfer_landmarks
+    from mmbuild.fmaps import descriptor_coefficients, groupwise_maps, p2p_from_fmap, pairwise_map, zoomout
+    from mmbuild.synth import make_database
+
+    faces = make_database(2, seed=5, n_vertices=n_vertices, pose="random", atlas="shuffled")
+    meshes = [f.mesh for f in faces]
+    n = meshes[0].n_vertices
+    t = time.perf_counter()
+    specs = [spectrum(m) for m in meshes]
+    _row(rows, "LB basis k=60 + all candidate functions, per scan", n, "",
+         (time.perf_counter() - t) / 2, base)
+    (b1, F1), (b2, F2) = ((sp.basis, sp.F) for sp in specs)
+    C = pairwise_map(b1.evals, b1.evecs, b1.mass, F1, b2.evals, b2.evecs, b2.mass, F2, k=30,
+                     faces_1=meshes[0].faces, faces_2=meshes[1].faces)
+    _row(rows, "pairwise map 30x30 (equation 8 + orientation)", n, "", _median_time(
+        lambda: pairwise_map(b1.evals, b1.evecs, b1.mass, F1, b2.evals, b2.evecs, b2.mass, F2, k=30,
+                             faces_1=meshes[0].faces, faces_2=meshes[1].faces), repeats), base)
+    _row(rows, "point-to-point (nearest neighbours)", n, "",
+         _median_time(lambda: p2p_from_fmap(C, b1.evecs, b2.evecs), repeats), base)
+    _row(rows, "ZoomOut 30 -> 60 (10k-vertex subsets)", n, "",
+         _median_time(lambda: zoomout(C, b1.evecs, b2.evecs, b2.mass, step=5, n_samples=10000), 1), base)
+    coefs = [descriptor_coefficients(b.evecs, b.mass, F, k=30) for b, F in ((b1, F1), (b2, F2))] * 5
+    evals = [b1.evals, b2.evals] * 5
+    _row(rows, "groupwise maps over 10 scans, orthonormal", n, "",
+         _median_time(lambda: groupwise_maps(evals, coefs, k=30, orthonormal=True), 1), base)
+    _row(rows, "landmark transfer to one scan (maps + ZoomOut + landmarks)", n, "", _median_time(
+        lambda: transfer_landmarks(meshes[0], [meshes[1].replace(landmarks=None)], spectra=specs), 1), base)
+    try:
+        from pyFM.functional import FunctionalMapping
+        from pyFM.mesh import TriMesh
+    except ImportError:
+        log.info("pyFM not installed (pip install pyfmaps): no pyFM rows")
+        return
+    m1, m2 = TriMesh(meshes[0].vertices, meshes[0].faces), TriMesh(meshes[1].vertices, meshes[1].faces)
+    t = time.perf_counter()
+    m1.process(k=60, intrinsic=False)
+    m2.process(k=60, intrinsic=False)
+    _row(rows, "  pyFM: LB basis k=60, per scan", n, "", (time.perf_counter() - t) / 2, base)
+    model = FunctionalMapping(m1, m2)
+    model.preprocess(n_descr=100, descr_type="WKS", k_process=60, k_descr=60)
+    _row(rows, "  pyFM: pairwise map 30x30 (+ orientation)", n, "",
+         _median_time(lambda: model.fit(K=(30, 30), w_orient=1.0), 1), base)
+    _row(rows, "  pyFM: point-to-point", n, "", _median_time(model.get_p2p, repeats), base)
+
+
 def run_bench(*, quick: bool = False, sizes=None, vertices=None, repeats: int | None = None,
-              builds=None) -> str:
+              builds=None, correspond: bool = True) -> str:
     """Time load, place, unwrap, context creation, rasterise + read back,
     interpolation of all channels, EXR write and the whole per-scan unwrap.
 
@@ -117,6 +164,9 @@ def run_bench(*, quick: bool = False, sizes=None, vertices=None, repeats: int | 
     builds : list of int, optional
         Whole builds of this many synthetic 30k-vertex scans at 1024² (default 20 and 100),
         each in a fresh process (for its peak memory).
+    correspond : bool
+        Functional-map rows (basis + functions, maps, point maps, groupwise; pyFM's
+        beside them when it is installed) at the first of ``vertices``.
 
     Returns
     -------
@@ -191,6 +241,9 @@ def run_bench(*, quick: bool = False, sizes=None, vertices=None, repeats: int | 
 
         for size in sizes:
             _alignment_rows(rows, base, size, repeats)
+
+    if correspond:
+        _correspond_rows(rows, base, vertices[0], repeats)
 
     builds = builds if builds is not None else ([3] if quick else [20, 100])
     if builds:
