@@ -32,6 +32,9 @@ __all__ = ["Spectrum", "spectrum", "LandmarkTransfer", "transfer_landmarks"]
 
 log = logging.getLogger(__name__)
 
+#: Every n-th HKS time and WKS energy used by the maps (see ``transfer_landmarks``).
+SPECTRAL_EVERY = (3, 10)
+
 #: Pull of the groupwise maps towards the orientation-aware pairwise maps (see
 #: :func:`mmbuild.fmaps.groupwise_maps` ``maps_prior``).
 GROUP_MAPS_WEIGHT = 0.01
@@ -77,8 +80,15 @@ def spectrum(mesh: TexturedMesh, *, k: int = 60, cache_dir=None, use_texture: bo
     return Spectrum(basis=basis, F=F, names=list(names))
 
 
-def _common(spectra):
-    names = [n for n in spectra[0].names if all(n in s.names for s in spectra[1:])]
+def _spectral_kept(name: str, every: tuple) -> bool:
+    for prefix, step in zip(("hks_", "wks_"), every):
+        if name.startswith(prefix) and name[len(prefix):].isdigit():
+            return int(name[len(prefix):]) % max(int(step), 1) == 0
+    return True
+
+
+def _common(spectra, every=(1, 1)):
+    names = [n for n in spectra[0].names if all(n in s.names for s in spectra[1:]) and _spectral_kept(n, every)]
     if not names:
         raise InputError("spectra", "the scans share no candidate function")
     return names, [s.F[:, [s.names.index(n) for n in names]] for s in spectra]
@@ -109,8 +119,8 @@ class LandmarkTransfer:
 
 def transfer_landmarks(reference: TexturedMesh, scans: list, *, k: int = 30, k_basis: int = 60,
                        mode: str = "pairwise", orthonormal: bool = False, refine: bool | None = None,
-                       zoom_step: int = 5, zoom_samples: int | None = 10000, cache_dir=None,
-                       spectra: list | None = None) -> list:
+                       zoom_step: int = 5, zoom_samples: int | None = 10000, spectral_every=SPECTRAL_EVERY,
+                       cache_dir=None, spectra: list | None = None) -> list:
     """Carry the reference's landmarks to scans without landmarks.
 
     Parameters
@@ -136,6 +146,11 @@ def transfer_landmarks(reference: TexturedMesh, scans: list, *, k: int = 30, k_b
     zoom_samples : int or None
         ZoomOut iterates on this many random vertices of each larger mesh (the final
         point map is dense); ``None``: all vertices.
+    spectral_every : (int, int)
+        Use every n-th HKS time and WKS energy of the candidate functions. The 30 HKS and
+        100 WKS columns, smooth in time / energy and nearly redundant, otherwise outnumber
+        the face-specific functions 130 to 15: measured landmark error with all / every
+        (3, 10): ICT-FaceKit 5.38 / 4.89 mm, synthetic faces 2.51 / 2.54 mm.
     cache_dir : path-like, optional
     spectra : list of Spectrum, optional
         Precomputed, ``[reference] + scans`` in order.
@@ -156,7 +171,7 @@ def transfer_landmarks(reference: TexturedMesh, scans: list, *, k: int = 30, k_b
     meshes = [reference] + list(scans)
     if spectra is None:
         spectra = [spectrum(m, k=k_basis, cache_dir=cache_dir) for m in meshes]
-    names, Fs = _common(spectra)
+    names, Fs = _common(spectra, spectral_every)
     log.info("functional maps on %d common functions", len(names))
     # each reference landmark as a point on a reference triangle: carried to the scan by
     # the barycentric mean of its corners' matches (no snapping to the nearest vertex on

@@ -614,13 +614,13 @@ def _correspond_stage(scans, names, out: Path, cfg: BuildConfig, bar, failed: li
     if not refs:
         log.error("no scan has landmarks: functional maps need one landmarked reference")
         return {}, set()
-    from mmbuild.correspond import spectrum, transfer_landmarks
+    from mmbuild.correspond import SPECTRAL_EVERY, spectrum, transfer_landmarks
 
     r = refs[0]
     ref_mesh = scans[r] if isinstance(scans[r], TexturedMesh) else load_mesh(scans[r])
     ckey = {"ref": _source_key(scans[r]), "mode": cfg.correspond, "k": cfg.correspond_k,
             "ortho": cfg.correspond_orthonormal, "refine": cfg.correspond_refine, "v": _CACHE_VERSION,
-            "landmarks": "barycentric"}
+            "landmarks": "barycentric", "spectral_every": list(SPECTRAL_EVERY)}
     result, todo = {}, []
     for i in need:
         f = out / "cache" / "correspond" / f"{names[i]}.landmarks.npy"
