@@ -695,7 +695,8 @@ def _feature_control_points(scans, idx, good, trusted, lm_px, ref_lm, transferre
 
     def scan(j):
         src = scans[idx[j]]
-        mesh = src if isinstance(src, TexturedMesh) else load_mesh(src, landmarks=good[j] not in transferred)
+        mesh = src if isinstance(src, TexturedMesh) else load_mesh(src, landmarks=False if good[j] in transferred
+                                                                  else None)
         if good[j] in transferred:
             mesh = mesh.replace(landmarks=transferred[good[j]])
         images = unwrap_scan(mesh.replace(name=good[j]), projection=cfg.projection, size=size, layout=layout,
@@ -707,7 +708,11 @@ def _feature_control_points(scans, idx, good, trusted, lm_px, ref_lm, transferre
 
     result, to_ref = {}, {}
     try:
-        ref = scan(r)
+        try:
+            ref = scan(r)
+        except (MmbuildError, ValueError, OSError) as exc:
+            log.warning("reference %s cannot be loaded for feature matches (%s); landmarks only", good[r], exc)
+            return result
         loaded = {}
 
         def get(j):

@@ -125,3 +125,30 @@ def test_feature_matches_sharpen_a_build_of_one_person(tmp_path, gl_rasteriser, 
     # measured 0.743 / 0.694 / 0.533 mm; 64-425 control points per scan
     assert len(counts) == 5 and min(counts) >= 30
     assert err["fmaps+matches"] < 0.85 * err["fmaps"] and err["fmaps+matches"] < err["landmarked"]
+
+
+def test_cli_build_with_feature_matches_from_files(tmp_path, caplog):
+    """Scan files, only the first with a landmark sidecar: `mmbuild build --feature-matches`
+    transfers landmarks, matches features with the landmarked scan and writes the model."""
+    import logging
+
+    from mmbuild.cli import main
+    from mmbuild.io import save_landmarks, save_mesh_obj
+
+    rng = np.random.default_rng(7)
+    identity = rng.standard_normal(8)
+    scans = tmp_path / "scans"
+    scans.mkdir()
+    for i in range(3):
+        f = synth.make_face(identity=identity, expression=None if i == 0 else synth.random_expression(rng),
+                            n_vertices=5000, seed=20 + i, pose="random", name=f"e{i}")
+        save_mesh_obj(scans / f"e{i}.obj", f.mesh.replace(landmarks=None))
+        if i == 0:
+            save_landmarks(scans / "e0.ljson", f.mesh.landmarks)
+    with caplog.at_level(logging.INFO, logger="mmbuild.pipeline"):
+        rc = main(["build", str(scans), "-o", str(tmp_path / "out"), "--size", "256", "--feature-matches"])
+    assert rc == 0 and (tmp_path / "out" / "model.h5").is_file()
+    assert not (tmp_path / "out" / "failed.json").exists()
+    counts = [int(r.getMessage().split("->")[1].split()[0]) for r in caplog.records
+              if "control points" in r.getMessage()]
+    assert len(counts) == 2 and min(counts) >= 20
