@@ -28,7 +28,8 @@ from mmbuild.flow import compose_maps, estimate_flow
 from mmbuild.tps import dense_map, fit_tps, identity_map, warp_image, warp_mask
 from mmbuild.unwrap import UVLayout, project
 
-__all__ = ["landmark_pixels", "map_points", "reference_landmarks", "tps_map", "feature_control_points", "flow_feature", "FlowRound",
+__all__ = ["landmark_pixels", "map_points", "reference_landmarks", "tps_map", "feature_control_points",
+           "flow_feature", "FlowRound",
            "anchor_map", "groupwise_flow", "warp_with_map"]
 
 log = logging.getLogger(__name__)

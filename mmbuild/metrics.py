@@ -14,7 +14,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["CorrespondenceError", "correspondence_spread", "principal_angles", "synth_correspondence_error"]
+__all__ = ["CorrespondenceError", "correspondence_spread", "similarity_directions", "principal_angles",
+           "synth_correspondence_error"]
 
 
 @dataclass(frozen=True)
@@ -61,6 +62,37 @@ def correspondence_spread(points: np.ndarray, present: np.ndarray | None = None)
     spread = np.where(cnt >= 2, spread, np.nan)
     v = spread[np.isfinite(spread)]
     return CorrespondenceError(spread, float(v.mean()), float(np.median(v)), float(np.percentile(v, 95)))
+
+
+def similarity_directions(mean_shape: np.ndarray) -> np.ndarray:
+    """The 7 infinitesimal similarity motions of a shape, as columns: 3 translations,
+    3 rotations (about the centroid) and the scale.
+
+    Generalised Procrustes removes these from every registered shape, so a true subspace
+    compared with a learned one (:func:`principal_angles`) gets them added.
+
+    Parameters
+    ----------
+    mean_shape : (n, 3) float64
+
+    Returns
+    -------
+    (3n, 7) float64
+    """
+    mu = np.asarray(mean_shape, dtype=np.float64)
+    if mu.ndim != 2 or mu.shape[1] != 3:
+        raise ValueError(f"mean_shape must have shape (n, 3), got {mu.shape}")
+    mu = mu - mu.mean(0)
+    cols = []
+    for ax in range(3):
+        t = np.zeros_like(mu)
+        t[:, ax] = 1.0
+        cols.append(t.ravel())
+        e = np.zeros(3)
+        e[ax] = 1.0
+        cols.append(np.cross(e, mu).ravel())
+    cols.append(mu.ravel())
+    return np.stack(cols, 1)
 
 
 def principal_angles(A: np.ndarray, B: np.ndarray) -> np.ndarray:

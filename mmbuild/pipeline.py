@@ -469,7 +469,7 @@ def build(scans, out, config: BuildConfig | None = None, *, attributes=None, pro
     if not all(map_file(nm).exists() for nm in good):
         extra = {}
         if cfg.feature_matches and trusted.any() and not trusted.all():
-            extra = _feature_control_points(scans, [ok_idx[j] for j in range(n)], good, trusted, lm_px, ref_lm,
+            extra = _feature_control_points(scans, ok_idx, good, trusted, lm_px, ref_lm,
                                             transferred, layout, size, out, cfg, bar, rasteriser)
         work = {j: out / "cache" / good[j] / "map-work.npy" for j in range(n)}
         lm_cur = lm_px.copy()

@@ -60,6 +60,7 @@ __all__ = [
     "evaluate",
     "surface_normals",
     "texture_color",
+    "resolve_pose",
     "random_identity",
     "random_expression",
     "random_pose",
@@ -1371,7 +1372,12 @@ def random_expression(rng: np.random.Generator, *, p_active: float = 0.5) -> np.
     return rng.uniform(0.0, 1.0, N_EXPRESSION) * (rng.uniform(size=N_EXPRESSION) < p_active)
 
 
-def _check_pose(pose, rng):
+def resolve_pose(pose, rng: np.random.Generator):
+    """A pose argument as ``(rotation (3, 3), translation (3,))`` float64.
+
+    ``None``: the identity; ``"random"``: :func:`random_pose` from ``rng``; a
+    ``(rotation, translation)`` pair is checked (shapes, proper rotation).
+    """
     if pose is None:
         return np.eye(3), np.zeros(3)
     if isinstance(pose, str):
@@ -1455,7 +1461,7 @@ def make_face(*, identity=None, expression=None, n_vertices: int = 30000, mouth_
     e = _pad(expression, N_EXPRESSION, "expression")
     if (e < 0).any() or (e > 1).any():
         raise ValueError(f"expression weights must lie in [0, 1], got {e.tolist()}")
-    R, t = _check_pose(pose, rng_pose)
+    R, t = resolve_pose(pose, rng_pose)
 
     # the sampling density follows the neutral face: an open mouth or a smile stretches
     # the mesh like skin (the mouth's membrane gets few, large triangles)

@@ -47,8 +47,8 @@ from scipy.spatial import Delaunay, cKDTree
 
 from mmbuild.functions import boundary_loops
 from mmbuild.mesh import TexturedMesh, vertex_normals
-from mmbuild.metrics import correspondence_spread
-from mmbuild.synth import random_pose
+from mmbuild.metrics import correspondence_spread, similarity_directions
+from mmbuild.synth import resolve_pose
 
 __all__ = [
     "DATA_DIR",
@@ -908,17 +908,6 @@ def _phong(bary: np.ndarray, corners: np.ndarray, S: np.ndarray, N: np.ndarray, 
     return q if mask is None else np.where(np.asarray(mask, bool)[:, None], q, p)
 
 
-def _pose(pose, rng):
-    if pose is None:
-        return np.eye(3), np.zeros(3)
-    if isinstance(pose, str):
-        if pose != "random":
-            raise ValueError(f"pose must be None, 'random' or (rotation, translation), got {pose!r}")
-        return random_pose(rng)
-    R, t = pose
-    return np.asarray(R, dtype=np.float64), np.asarray(t, dtype=np.float64)
-
-
 def make_ict_scan(data: IctData, *, identity=None, expression=None, n_vertices: int = 15000,
                   noise_mm: float = 0.0, landmark_noise_mm: float = 0.0, pose="random", seed=None,
                   rings: int | None = None, fill_holes: bool = True, n_holes: int = 0,
@@ -1007,7 +996,7 @@ def make_ict_scan(data: IctData, *, identity=None, expression=None, n_vertices: 
         t2 = np.cross(nl, t1)
         g = s_noise.normal(0.0, landmark_noise_mm, (len(lm), 2))
         lm += g[:, :1] * t1 + g[:, 1:] * t2
-    R, t = _pose(pose, s_pose)
+    R, t = resolve_pose(pose, s_pose)
     uv = _atlas_uv(flat, s_atlas, int(texture_size))
     texture = _paint(data, uv, faces, neutral, int(texture_size))
     mesh = TexturedMesh(vertices=X @ R.T + t, faces=faces, uv=uv, faces_uv=faces.copy(), texture=texture,
@@ -1164,14 +1153,4 @@ def true_identity_basis(data: IctData, res, model, *, k: int | None = None, weig
         w = w[:, : dirs.shape[0]]
         dirs = np.einsum("sk,knc->snc", w - w.mean(0), dirs)
     R = procrustes(base, model.mean_shape).rotation
-    cols = [(d @ R.T).ravel() for d in dirs]
-    mu = model.mean_shape - model.mean_shape.mean(0)
-    for ax in range(3):
-        t = np.zeros_like(mu)
-        t[:, ax] = 1.0
-        cols.append(t.ravel())
-        e = np.zeros(3)
-        e[ax] = 1.0
-        cols.append(np.cross(e, mu).ravel())
-    cols.append(mu.ravel())
-    return np.stack(cols, 1)
+    return np.column_stack([(d @ R.T).ravel() for d in dirs] + [similarity_directions(model.mean_shape)])

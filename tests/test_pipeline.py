@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from mmbuild import synth
-from mmbuild.metrics import synth_correspondence_error
+from mmbuild.metrics import similarity_directions, synth_correspondence_error
 from mmbuild.pipeline import BuildConfig, build, discover_scans
 
 
@@ -96,16 +96,7 @@ def true_identity_basis(res, model):
         e = np.zeros(synth.N_IDENTITY)
         e[k] = 1.0
         cols.append((synth.evaluate(st_ref, identity=e) - base).ravel())
-    mu = model.mean_shape - model.mean_shape.mean(0)
-    for a in range(3):
-        t = np.zeros_like(mu)
-        t[:, a] = 1
-        cols.append(t.ravel())
-        w = np.zeros(3)
-        w[a] = 1
-        cols.append(np.cross(w, mu).ravel())
-    cols.append(mu.ravel())
-    B = np.stack(cols, 1)
+    B = np.column_stack(cols + [similarity_directions(model.mean_shape)])
     return B[:, np.linalg.norm(B, axis=0) > 1e-9]  # the colour-only identity components have no shape
 
 
