@@ -119,10 +119,14 @@ def _correspond_rows(rows, base, n_vertices, repeats):
     _row(rows, "pairwise map 30x30 (equation 8 + orientation)", n, "", _median_time(
         lambda: pairwise_map(b1.evals, b1.evecs, b1.mass, F1, b2.evals, b2.evecs, b2.mass, F2, k=30,
                              faces_1=meshes[0].faces, faces_2=meshes[1].faces), repeats), base)
-    _row(rows, "point-to-point (nearest neighbours)", n, "",
+    faces = {"faces_1": meshes[0].faces, "faces_2": meshes[1].faces}
+    _row(rows, "point-to-point (mesh-guided nearest neighbours)", n, "",
+         _median_time(lambda: p2p_from_fmap(C, b1.evecs, b2.evecs, **faces), repeats), base)
+    _row(rows, "point-to-point (exact nearest neighbours, KD-tree)", n, "",
          _median_time(lambda: p2p_from_fmap(C, b1.evecs, b2.evecs), repeats), base)
     _row(rows, "ZoomOut 30 -> 60 (10k-vertex subsets)", n, "",
-         _median_time(lambda: zoomout(C, b1.evecs, b2.evecs, b2.mass, step=5, n_samples=10000), 1), base)
+         _median_time(lambda: zoomout(C, b1.evecs, b2.evecs, b2.mass, step=5, n_samples=10000, **faces), 1),
+         base)
     coefs = [descriptor_coefficients(b.evecs, b.mass, F, k=30) for b, F in ((b1, F1), (b2, F2))] * 5
     evals = [b1.evals, b2.evals] * 5
     _row(rows, "groupwise maps over 10 scans, orthonormal", n, "",

@@ -211,10 +211,12 @@ def transfer_landmarks(reference: TexturedMesh, scans: list, *, k: int = 30, k_b
             big = zoom_samples is not None and max(len(B[j].evecs), len(B[0].evecs)) > zoom_samples
             r = zoomout(C, B[j].evecs, B[0].evecs, B[0].mass, step=zoom_step,
                         k_final=min(k_basis, B[j].evecs.shape[1], B[0].evecs.shape[1]),
-                        n_samples=zoom_samples if big else None)
+                        n_samples=zoom_samples if big else None, faces_1=meshes[j].faces,
+                        faces_2=meshes[0].faces)
             C, p2p = r.C_21, r.p2p_21
         else:
-            p2p = p2p_from_fmap(C, B[j].evecs[:, :C.shape[1]], B[0].evecs[:, :C.shape[0]])
+            p2p = p2p_from_fmap(C, B[j].evecs[:, :C.shape[1]], B[0].evecs[:, :C.shape[0]],
+                                faces_1=meshes[j].faces, faces_2=meshes[0].faces)
         ids = np.asarray(p2p[lm_ref], dtype=np.int64)
         v = meshes[j].vertices
         mean = np.einsum("lc,lcd->ld", lm_bary, v[p2p[lm_corners]])

@@ -228,9 +228,7 @@ def descriptor_coefficients(evecs: np.ndarray, mass, F: np.ndarray, *, k: int | 
     n = e.shape[0]
     M = _mass("mass", mass, n)
     f = _functions("F", F, n)
-    if normalize:
-        f = _normalise_columns(f, M)
-    return e.T @ (M @ f)
+    return _project(e, M, f, normalize)[1]
 
 
 def orientation_operators(evecs: np.ndarray, faces: np.ndarray, G: np.ndarray) -> np.ndarray:
@@ -262,22 +260,16 @@ def orientation_operators(evecs: np.ndarray, faces: np.ndarray, G: np.ndarray) -
     f = _faces("faces", faces, n)
     g = _functions("G", G, n)
     m, q = f.shape[0], g.shape[1]
-    U = e[f[:, 0]] + e[f[:, 1]] + e[f[:, 2]]                       # (m, k): 3 x mean of phi over the face
-    # W_g (n x m), W_g[c_b, t] = (g[c_{b-1}] - g[c_{b+1}]) / 6 for corner b of face t, so that
-    # (W_g^T evecs)[t, j] = area_t / 3 * <n x grad g, grad phi_j>_t and O_g = U^T W_g^T evecs
-    # = (evecs^T W_g U)^T.  One CSR structure serves every g.
-    rows = f.T.ravel()                                              # corner b of face t at b*m + t
-    cols = np.tile(np.arange(m), 3)
-    order = np.lexsort((cols, rows))
-    indices = cols[order]
-    indptr = np.concatenate([[0], np.cumsum(np.bincount(rows, minlength=n))])
+    V = [e[f[:, b]] for b in range(3)]                              # (m, k): phi at corner b
+    U = V[0] + V[1] + V[2]                                          # 3 x mean of phi over the face
+    # per face t, sum_b (g[c_{b-1}] - g[c_{b+1}]) / 6 phi(c_b) is area_t / 3 times
+    # <n x grad g, grad phi>_t, so O_g = U^T Z_g (one dense product per g)
     gf = g[f]                                                       # (m, 3, q)
-    vals = (np.concatenate([gf[:, (b - 1) % 3] - gf[:, (b + 1) % 3] for b in range(3)]) / 6.0)[order]
-    Y = np.empty((n, q * k))
+    out = np.empty((q, k, k))
     for j in range(q):
-        W = sp.csr_matrix((vals[:, j], indices, indptr), shape=(n, m))
-        Y[:, j * k:(j + 1) * k] = W @ U
-    return np.ascontiguousarray((e.T @ Y).reshape(k, q, k).transpose(1, 2, 0))
+        Z = sum(((gf[:, (b - 1) % 3, j] - gf[:, (b + 1) % 3, j]) / 6.0)[:, None] * V[b] for b in range(3))
+        out[j] = U.T @ Z
+    return out
 
 
 def _orientation_functions(F1n, F2n, A1, A2, n_orient):
@@ -289,11 +281,24 @@ def _orientation_functions(F1n, F2n, A1, A2, n_orient):
     return F1n @ V, F2n @ V
 
 
-def _normalise_columns(F, M):
-    MF = M @ F
-    norm = np.sqrt(np.maximum(np.einsum("ij,ij->j", F, MF), 0.0))
-    scale = np.divide(1.0, norm, out=np.zeros_like(norm), where=norm > 0)
-    return F * scale
+def _mass_times(M, F):
+    """``M @ F``; a diagonal sparse ``M`` (lumped mass) as a row scaling."""
+    if sp.issparse(M):
+        M = M.tocsr()
+        n = M.shape[0]
+        if M.nnz == n and np.array_equal(M.indptr, np.arange(n + 1)) and np.array_equal(M.indices, np.arange(n)):
+            return M.data[:, None] * F
+    return M @ F
+
+
+def _project(e, M, F, normalize):
+    """``(F', e^T M F')`` with ``F'`` = ``F`` scaled to unit ``M``-norm columns if ``normalize``."""
+    MF = _mass_times(M, F)
+    if normalize:
+        norm = np.sqrt(np.maximum(np.einsum("ij,ij->j", F, MF), 0.0))
+        scale = np.divide(1.0, norm, out=np.zeros_like(norm), where=norm > 0)
+        F, MF = F * scale, MF * scale
+    return F, e.T @ MF
 
 
 # --------------------------------------------------------------------------- pairwise map
@@ -475,9 +480,7 @@ def pairwise_map(evals_1: np.ndarray, evecs_1: np.ndarray, mass_1, F_1: np.ndarr
 
 def _pairwise(l1, e1, M1, f1, fc1, l2, e2, M2, f2, fc2, w_desc, w_comm, w_orient, n_orient,
               normalize):
-    if normalize:
-        f1, f2 = _normalise_columns(f1, M1), _normalise_columns(f2, M2)
-    A1, A2 = e1.T @ (M1 @ f1), e2.T @ (M2 @ f2)
+    (f1, A1), (f2, A2) = _project(e1, M1, f1, normalize), _project(e2, M2, f2, normalize)
     t = A1.shape[1]
     mask = _lap_mask(l1, l2, max(l1.max(), l2.max()))
     if fc1 is not None:
@@ -1014,6 +1017,16 @@ def _groupwise(lam, A, S, alpha, reference, orthonormal, init, prior, max_iter, 
 #: at 10k x 12k the KD-tree was already 3x faster, and at 50k x 50k ~0.9 s (30-D).
 _BRUTE_PAIRS = 2e7
 
+#: Above this many (point, query) pairs, and when both meshes' faces are given, nearest
+#: neighbours are found by the mesh-guided search (:func:`_graph_nn`).  On two 50k-vertex
+#: synthetic face scans in 30-D the KD-tree took 3.7-4.8 s (scipy's cKDTree 3.5-12 s,
+#: blocked float32 brute force 14 s) and the guided search 0.9 s, 99.3 % of the matches
+#: identical and the others 0.015 mm away on average.
+_GRAPH_PAIRS = 4e8
+
+#: One exactly matched query vertex per this many, seeding the guided search.
+_GRAPH_STEP = 16
+
 
 def _nn(points, queries):
     """Index of (and distance to) the nearest row of ``points`` for each row of ``queries``."""
@@ -1034,18 +1047,115 @@ def _nn(points, queries):
     return idx[:, 0].astype(np.int64), dist[:, 0]
 
 
-def _p2p(C, e1, e2, mutual=False, adjoint=False):
+def _adjacency(faces: np.ndarray, n: int) -> sp.csr_matrix:
+    e = np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]])
+    A = sp.coo_matrix((np.ones(len(e)), (e[:, 0], e[:, 1])), shape=(n, n)).tocsr()
+    return ((A + A.T) > 0).astype(np.float64).tocsr()
+
+
+def _neighbour_table(A: sp.csr_matrix) -> np.ndarray:
+    """(n, max degree) vertex neighbours, rows padded with the vertex itself."""
+    n = A.shape[0]
+    deg = np.diff(A.indptr)
+    table = np.repeat(np.arange(n, dtype=np.int64)[:, None], max(int(deg.max(initial=0)), 1), axis=1)
+    rows = np.repeat(np.arange(n), deg)
+    table[rows, np.arange(A.nnz) - np.repeat(A.indptr[:-1], deg)] = A.indices
+    return table
+
+
+def _descend(points, queries, table, start, block=8192):
+    """Greedy descent on the point mesh: from ``start``, move each query's match to the
+    neighbouring vertex nearest the query until no neighbour is nearer."""
+    cur = start.copy()
+    diff = queries - points[cur]
+    d = np.einsum("ij,ij->i", diff, diff)
+    active = np.arange(queries.shape[0])
+    while active.size:
+        moved = []
+        for a in range(0, active.size, block):
+            q = active[a:a + block]
+            cand = table[cur[q]]
+            diff = queries[q, None, :] - points[cand]
+            dc = np.einsum("ijk,ijk->ij", diff, diff)
+            b = dc.argmin(axis=1)
+            db = dc[np.arange(q.size), b]
+            better = db < d[q]
+            cur[q[better]] = cand[better, b[better]]
+            d[q[better]] = db[better]
+            moved.append(q[better])
+        active = np.concatenate(moved)
+    return cur, d
+
+
+def _graph_nn(points, queries, faces_points, faces_queries):
+    """Nearest rows of ``points`` for the rows of ``queries``, guided by the two meshes.
+
+    Both point sets are vertex embeddings of meshes whose point map is continuous, so a
+    query's match is found by greedy descent on the point mesh from the match of a
+    nearby query (PatchMatch-like): every ``_GRAPH_STEP``-th query is matched exactly
+    (KD-tree), each other query starts from the match of the graph-nearest exact one,
+    descends, then tries its mesh neighbours' matches and descends again.  Approximate:
+    a query whose nearest point lies in another basin of the embedding distance keeps a
+    local minimum (0.7 % of the queries on 50k-vertex face scans, 0.015 mm mean shift).
+    """
+    from scipy.sparse.csgraph import dijkstra
+
+    n_q = queries.shape[0]
+    points = np.ascontiguousarray(points)
+    queries = np.ascontiguousarray(queries)
+    table_p = _neighbour_table(_adjacency(faces_points, points.shape[0]))
+    A_q = _adjacency(faces_queries, n_q)
+    seeds = np.arange(0, n_q, _GRAPH_STEP)
+    seed_match, _ = _nn(points, queries[seeds])
+    _, _, source = dijkstra(A_q, indices=seeds, min_only=True, return_predecessors=True, unweighted=True)
+    where = np.full(n_q, -1, dtype=np.int64)
+    where[seeds] = np.arange(seeds.size)
+    unreached = source < 0  # a piece of the query mesh without a seed: match it exactly
+    start = np.zeros(n_q, dtype=np.int64)
+    start[~unreached] = seed_match[where[source[~unreached]]]
+    if unreached.any():
+        start[unreached] = _nn(points, queries[unreached])[0]
+    cur, d = _descend(points, queries, table_p, start)
+    # one propagation sweep: a neighbour's match may sit in a better basin
+    cand = cur[_neighbour_table(A_q)]
+    diff = queries[:, None, :] - points[cand]
+    dc = np.einsum("ijk,ijk->ij", diff, diff)
+    b = dc.argmin(axis=1)
+    better = dc[np.arange(n_q), b] < d
+    cur = np.where(better, cand[np.arange(n_q), b], cur)
+    cur, d = _descend(points, queries, table_p, cur)
+    return cur, np.sqrt(d)
+
+
+def _nearest(points, queries, faces_points=None, faces_queries=None):
+    if (faces_points is not None and faces_queries is not None
+            and points.shape[0] * queries.shape[0] > _GRAPH_PAIRS):
+        return _graph_nn(points, queries, faces_points, faces_queries)
+    return _nn(points, queries)
+
+
+def _p2p(C, e1, e2, mutual=False, adjoint=False, faces=(None, None)):
     emb1, emb2 = (e1[:, :C.shape[1]], e2[:, :C.shape[0]] @ C) if adjoint else \
         (e1[:, :C.shape[1]] @ C.T, e2[:, :C.shape[0]])
-    p2p_21, _ = _nn(emb1, emb2)
+    p2p_21, _ = _nearest(emb1, emb2, faces[0], faces[1])
     if mutual:
-        p2p_12, _ = _nn(emb2, emb1)
+        p2p_12, _ = _nearest(emb2, emb1, faces[1], faces[0])
         p2p_21 = np.where(p2p_12[p2p_21] == np.arange(p2p_21.size), p2p_21, -1)
     return p2p_21
 
 
+def _mesh_faces(faces_1, faces_2, n1, n2):
+    if (faces_1 is None) != (faces_2 is None):
+        raise InputError("faces_1" if faces_1 is None else "faces_2",
+                         "must be given together with the other mesh's faces (or neither)")
+    if faces_1 is None:
+        return None, None
+    return _faces("faces_1", faces_1, n1), _faces("faces_2", faces_2, n2)
+
+
 def p2p_from_fmap(C_21: np.ndarray, evecs_1: np.ndarray, evecs_2: np.ndarray, *,
-                  mutual: bool = False, adjoint: bool = False,
+                  mutual: bool = False, adjoint: bool = False, faces_1: np.ndarray | None = None,
+                  faces_2: np.ndarray | None = None,
                   blas_threads: int | None = DEFAULT_BLAS_THREADS) -> np.ndarray:
     """Point-to-point map from a functional map by nearest neighbours (section 6).
 
@@ -1057,6 +1167,13 @@ def p2p_from_fmap(C_21: np.ndarray, evecs_1: np.ndarray, evecs_2: np.ndarray, *,
     ``evecs_2 @ C_21`` instead (Ezuz & Ben-Chen 2017: the pull-back of a point map
     satisfies ``evecs_1[p2p_21] ~ evecs_2 @ C_21``); both agree for orthogonal maps.
 
+    With both meshes' faces on large meshes (over 4e8 vertex pairs, e.g. 20k x 20k), the
+    search is guided by the meshes instead: a point map between two surfaces is
+    continuous, so every 16th vertex is matched exactly and the others by greedy descent
+    on mesh 1 from a nearby vertex's match, then one sweep over the mesh neighbours'
+    matches.  On two 50k-vertex face scans (30-D) it took 0.9 s against 3.7-4.8 s for the
+    KD-tree; 99.3 % of the matches were identical, the rest 0.015 mm off on average.
+
     Parameters
     ----------
     C_21 : (k2, k1) float64
@@ -1066,6 +1183,9 @@ def p2p_from_fmap(C_21: np.ndarray, evecs_1: np.ndarray, evecs_2: np.ndarray, *,
         Set to ``-1`` the vertices of mesh 2 whose match is not a mutual nearest
         neighbour (see :func:`mutual_nearest`).
     adjoint : bool
+    faces_1 : (m1, 3) int64, optional
+    faces_2 : (m2, 3) int64, optional
+        The meshes' triangles, for the mesh-guided search on large meshes (give both).
     blas_threads : int or None
         BLAS threads (see :data:`DEFAULT_BLAS_THREADS`).
 
@@ -1077,8 +1197,9 @@ def p2p_from_fmap(C_21: np.ndarray, evecs_1: np.ndarray, evecs_2: np.ndarray, *,
     """
     C = _fmap("C_21", C_21)
     e1, e2 = _evecs("evecs_1", evecs_1, C.shape[1]), _evecs("evecs_2", evecs_2, C.shape[0])
+    faces = _mesh_faces(faces_1, faces_2, e1.shape[0], e2.shape[0])
     with _blas(blas_threads):
-        return _p2p(C, e1, e2, mutual, adjoint)
+        return _p2p(C, e1, e2, mutual, adjoint, faces)
 
 
 def mutual_nearest(C_21: np.ndarray, evecs_1: np.ndarray, evecs_2: np.ndarray, *,
@@ -1161,7 +1282,8 @@ class Refinement:
 
 def zoomout(C_21: np.ndarray, evecs_1: np.ndarray, evecs_2: np.ndarray, mass_2, *,
             k_final: int | None = None, step: int = 1, n_samples: int | None = None,
-            seed: int = 0, blas_threads: int | None = DEFAULT_BLAS_THREADS) -> Refinement:
+            seed: int = 0, faces_1: np.ndarray | None = None, faces_2: np.ndarray | None = None,
+            blas_threads: int | None = DEFAULT_BLAS_THREADS) -> Refinement:
     """ZoomOut refinement (Melzi et al. 2019): alternate point and functional maps, growing k.
 
     From ``C_21`` of size ``k``: the point map (:func:`p2p_from_fmap`), then the
@@ -1188,6 +1310,9 @@ def zoomout(C_21: np.ndarray, evecs_1: np.ndarray, evecs_2: np.ndarray, mass_2, 
         final point map is dense.  ``None`` uses every vertex.
     seed : int
         Seed of the vertex subsets.
+    faces_1, faces_2 : (m, 3) int64, optional
+        The meshes' triangles: dense point maps on large meshes by the mesh-guided
+        search (see :func:`p2p_from_fmap`).
     blas_threads : int or None
 
     Returns
@@ -1196,6 +1321,7 @@ def zoomout(C_21: np.ndarray, evecs_1: np.ndarray, evecs_2: np.ndarray, mass_2, 
     """
     C = _fmap("C_21", C_21)
     e1, e2 = _evecs("evecs_1", evecs_1), _evecs("evecs_2", evecs_2)
+    faces = _mesh_faces(faces_1, faces_2, e1.shape[0], e2.shape[0])
     if k_final is None:
         k_final = min(e1.shape[1], e2.shape[1])
     k_final = _check_k(k_final)
@@ -1218,7 +1344,7 @@ def zoomout(C_21: np.ndarray, evecs_1: np.ndarray, evecs_2: np.ndarray, mass_2, 
         while True:
             kn2, kn1 = min(C.shape[0] + step, k_final), min(C.shape[1] + step, k_final)
             if sub is None:
-                p = _p2p(C, e1, e2)
+                p = _p2p(C, e1, e2, faces=faces)
                 C = e2[:, :kn2].T @ (M2 @ e1[p, :kn1])
             else:
                 sub1, sub2, w = sub
@@ -1228,7 +1354,7 @@ def zoomout(C_21: np.ndarray, evecs_1: np.ndarray, evecs_2: np.ndarray, mass_2, 
             it += 1
             if C.shape == (k_final, k_final):
                 break
-        p2p = _p2p(C, e1, e2)
+        p2p = _p2p(C, e1, e2, faces=faces)
     return Refinement(C, p2p, it)
 
 

@@ -444,6 +444,30 @@ def test_mutual_p2p_marks_unreliable_vertices(two_faces):
     assert err[i2].mean() < err.mean()
 
 
+def test_mesh_guided_p2p_matches_exact_nearest_neighbours(two_faces, monkeypatch):
+    """The mesh-guided search (used on large meshes) against exact nearest neighbours."""
+    s1, s2 = two_faces
+    C = fmap(s1, s2)
+    for k, C_k in ((30, C), (60, fm.zoomout(C, s1.b.evecs, s2.b.evecs, s2.b.mass).C_21)):
+        exact = fm.p2p_from_fmap(C_k, s1.b.evecs, s2.b.evecs, faces_1=s1.f, faces_2=s2.f)
+        monkeypatch.setattr(fm, "_GRAPH_PAIRS", 0)   # force the guided search on these small meshes
+        guided = fm.p2p_from_fmap(C_k, s1.b.evecs, s2.b.evecs, faces_1=s1.f, faces_2=s2.f)
+        monkeypatch.undo()
+        same = np.mean(guided == exact)
+        # the guided match is never nearer than the exact one, and rarely farther
+        emb1, emb2 = s1.b.evecs[:, :k] @ C_k.T, s2.b.evecs[:, :k]
+        d_exact = np.linalg.norm(emb1[exact] - emb2, axis=1)
+        d_guided = np.linalg.norm(emb1[guided] - emb2, axis=1)
+        assert np.all(d_guided >= d_exact - 1e-12)
+        off = np.linalg.norm(s1.v[guided] - s1.v[exact], axis=1)
+        print(f"\nguided p2p, k={k}: {100 * same:.2f} % identical, mean {off.mean():.3f} mm from exact")
+        assert same > 0.97 and off.mean() < 0.2
+        # the point-map error is as good as the exact one's
+        assert p2p_error(guided, s1, s2).mean() < p2p_error(exact, s1, s2).mean() + 0.05
+    with pytest.raises(InputError, match="faces_2"):
+        fm.p2p_from_fmap(C, s1.b.evecs, s2.b.evecs, faces_1=s1.f)
+
+
 # --------------------------------------------------------------------------- validation
 
 def test_bad_inputs_name_the_argument(same_face):
