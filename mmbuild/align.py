@@ -380,19 +380,7 @@ def groupwise_flow(n_scans: int, load: Callable[[int], tuple], get_map: Callable
                 log.warning("scan %d does not overlap the reference; its map is unchanged", i)
                 continue
             total_res += float(np.abs(warped[both] - ref[both]).mean()) * both.sum()
-            if scale != 1.0:
-                h, w = ref.shape[:2]
-                sz = (max(8, int(round(w * scale))), max(8, int(round(h * scale))))
-
-                def small(a, nearest=False):
-                    return cv2.resize(a, sz, interpolation=cv2.INTER_NEAREST if nearest else cv2.INTER_AREA)
-
-                flow = estimate_flow(small(ref), small(np.nan_to_num(warped)),
-                                     mask=small(ref_mask.astype(np.uint8), True) > 0,
-                                     source_mask=small(wmask.astype(np.uint8), True) > 0, **flow_kwargs)
-                flow = _resize_flow(flow, ref.shape[:2])
-            else:
-                flow = estimate_flow(ref, warped, mask=ref_mask, source_mask=wmask, **flow_kwargs)
+            flow = _flow_at_scale(ref, warped, ref_mask, wmask, scale, flow_kwargs)
             new = compose_maps(m, flow)
             if anchors is not None and anchors[2][i]:
                 new = anchor_map(new, anchors[0], anchors[1][i])
@@ -404,3 +392,18 @@ def groupwise_flow(n_scans: int, load: Callable[[int], tuple], get_map: Callable
         log.info("flow round %d: mean flow %.3f px, residual %.4f", r, stats.mean_flow_px, stats.residual)
         history.append(stats)
     return history
+
+
+def _flow_at_scale(ref, src, ref_mask, src_mask, scale, flow_kwargs):
+    """:func:`estimate_flow` of ``src`` onto ``ref``, estimated at ``scale`` of the resolution."""
+    if scale == 1.0:
+        return estimate_flow(ref, src, mask=ref_mask, source_mask=src_mask, **flow_kwargs)
+    h, w = ref.shape[:2]
+    sz = (max(8, int(round(w * scale))), max(8, int(round(h * scale))))
+
+    def small(a, nearest=False):
+        return cv2.resize(a, sz, interpolation=cv2.INTER_NEAREST if nearest else cv2.INTER_AREA)
+
+    flow = estimate_flow(small(ref), small(np.nan_to_num(src)), mask=small(ref_mask.astype(np.uint8), True) > 0,
+                         source_mask=small(src_mask.astype(np.uint8), True) > 0, **flow_kwargs)
+    return _resize_flow(flow, ref.shape[:2])

@@ -259,7 +259,7 @@ def orientation_operators(evecs: np.ndarray, faces: np.ndarray, G: np.ndarray) -
     n, k = e.shape
     f = _faces("faces", faces, n)
     g = _functions("G", G, n)
-    m, q = f.shape[0], g.shape[1]
+    q = g.shape[1]
     V = [e[f[:, b]] for b in range(3)]                              # (m, k): phi at corner b
     U = V[0] + V[1] + V[2]                                          # 3 x mean of phi over the face
     # per face t, sum_b (g[c_{b-1}] - g[c_{b+1}]) / 6 phi(c_b) is area_t / 3 times
