@@ -104,8 +104,9 @@ def part_pair(n):
     args = (b1.evals, b1.evecs, b1.mass, D1, b2.evals, b2.evecs, b2.mass, D2)
     C0, t_plain = timed(lambda: fm.pairwise_map(*args, w_orient=0.0), 3)
     C, t_orient = timed(lambda: fm.pairwise_map(*args, faces_1=f1, faces_2=f2), 3)
-    p, t_p2p = timed(lambda: fm.p2p_from_fmap(C, b1.evecs, b2.evecs), 3)
-    z, t_zo = timed(lambda: fm.zoomout(C, b1.evecs, b2.evecs, b2.mass, n_samples=5000))
+    pe, t_exact = timed(lambda: fm.p2p_from_fmap(C, b1.evecs, b2.evecs), 3)
+    p, t_p2p = timed(lambda: fm.p2p_from_fmap(C, b1.evecs, b2.evecs, faces_1=f1, faces_2=f2), 3)
+    z, t_zo = timed(lambda: fm.zoomout(C, b1.evecs, b2.evecs, b2.mass, n_samples=5000, faces_1=f1, faces_2=f2))
     p0 = fm.p2p_from_fmap(C0, b1.evecs, b2.evecs)
     py = _pyfm_pair_times(v1, f1, v2, f2)
     rows = [
@@ -114,8 +115,10 @@ def part_pair(n):
         ("pairwise_map 30x30, no orientation", f"{t_plain:.3f}", py.get("fit", "-"),
          "mean %.2f / p95 %.2f mm, correct side %.3f" % (*error(p0, v1, v2), side(p0, v1, v2))),
         ("pairwise_map 30x30, orientation term", f"{t_orient:.3f}", py.get("fit_orient", "-"), ""),
-        ("p2p_from_fmap (nearest neighbours)", f"{t_p2p:.3f}", py.get("p2p", "-"),
-         "mean %.2f / p95 %.2f mm, correct side %.3f" % (*error(p, v1, v2), side(p, v1, v2))),
+        ("p2p_from_fmap (exact nearest neighbours)", f"{t_exact:.3f}", py.get("p2p", "-"),
+         "mean %.2f / p95 %.2f mm, correct side %.3f" % (*error(pe, v1, v2), side(pe, v1, v2))),
+        ("p2p_from_fmap (mesh-guided, faces given)", f"{t_p2p:.3f}", "-",
+         "mean %.2f / p95 %.2f mm, %.2f %% identical to exact" % (*error(p, v1, v2), 100 * np.mean(p == pe))),
         ("zoomout 30 -> 60, 5000 samples", f"{t_zo:.2f}", "-",
          "mean %.2f / p95 %.2f mm" % error(z.p2p_21, v1, v2)),
     ]
