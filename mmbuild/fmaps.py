@@ -1203,7 +1203,8 @@ def p2p_from_fmap(C_21: np.ndarray, evecs_1: np.ndarray, evecs_2: np.ndarray, *,
 
 
 def mutual_nearest(C_21: np.ndarray, evecs_1: np.ndarray, evecs_2: np.ndarray, *,
-                   adjoint: bool = False, blas_threads: int | None = DEFAULT_BLAS_THREADS):
+                   adjoint: bool = False, faces_1: np.ndarray | None = None, faces_2: np.ndarray | None = None,
+                   blas_threads: int | None = DEFAULT_BLAS_THREADS):
     """Mutually nearest vertex pairs in the spectral embedding (the reliable matches).
 
     Parameters
@@ -1213,6 +1214,8 @@ def mutual_nearest(C_21: np.ndarray, evecs_1: np.ndarray, evecs_2: np.ndarray, *
     evecs_2 : (n2, >= k2) float64
     adjoint : bool
         See :func:`p2p_from_fmap`.
+    faces_1, faces_2 : (m, 3) int64, optional
+        See :func:`p2p_from_fmap` (mesh-guided search on large meshes).
     blas_threads : int or None
 
     Returns
@@ -1222,7 +1225,8 @@ def mutual_nearest(C_21: np.ndarray, evecs_1: np.ndarray, evecs_2: np.ndarray, *
         ``idx_1[i]`` on mesh 1 and ``idx_2[i]`` on mesh 2 are each other's nearest
         neighbour; sorted by ``idx_2``.
     """
-    p = p2p_from_fmap(C_21, evecs_1, evecs_2, mutual=True, adjoint=adjoint, blas_threads=blas_threads)
+    p = p2p_from_fmap(C_21, evecs_1, evecs_2, mutual=True, adjoint=adjoint, faces_1=faces_1, faces_2=faces_2,
+                      blas_threads=blas_threads)
     idx_2 = np.flatnonzero(p >= 0).astype(np.int64)
     return p[idx_2], idx_2
 
@@ -1259,7 +1263,7 @@ def fmap_from_p2p(p2p_21: np.ndarray, evecs_1: np.ndarray, evecs_2: np.ndarray, 
         raise InputError("p2p_21", f"must have one entry per vertex of mesh 2 ({e2.shape[0]}), "
                                    f"got {p.shape[0]}")
     M2 = _mass("mass_2", mass_2, e2.shape[0])
-    return e2.T @ (M2 @ e1[p])
+    return e2.T @ _mass_times(M2, e1[p])
 
 
 @dataclass(frozen=True, eq=False)
@@ -1345,7 +1349,7 @@ def zoomout(C_21: np.ndarray, evecs_1: np.ndarray, evecs_2: np.ndarray, mass_2, 
             kn2, kn1 = min(C.shape[0] + step, k_final), min(C.shape[1] + step, k_final)
             if sub is None:
                 p = _p2p(C, e1, e2, faces=faces)
-                C = e2[:, :kn2].T @ (M2 @ e1[p, :kn1])
+                C = e2[:, :kn2].T @ _mass_times(M2, e1[p, :kn1])
             else:
                 sub1, sub2, w = sub
                 p = _p2p(C, sub1, sub2)
@@ -1359,8 +1363,8 @@ def zoomout(C_21: np.ndarray, evecs_1: np.ndarray, evecs_2: np.ndarray, mass_2, 
 
 
 def spectral_icp(C_21: np.ndarray, evecs_1: np.ndarray, evecs_2: np.ndarray, mass_2, *,
-                 n_iter: int = 10, orthogonal: bool = True,
-                 blas_threads: int | None = DEFAULT_BLAS_THREADS) -> Refinement:
+                 n_iter: int = 10, orthogonal: bool = True, faces_1: np.ndarray | None = None,
+                 faces_2: np.ndarray | None = None, blas_threads: int | None = DEFAULT_BLAS_THREADS) -> Refinement:
     """Spectral ICP (Ovsjanikov et al. 2012): alternate point map and (orthogonal) map at fixed k.
 
     Measured as accurate as or slightly less accurate than :func:`zoomout` on the synthetic
@@ -1376,6 +1380,8 @@ def spectral_icp(C_21: np.ndarray, evecs_1: np.ndarray, evecs_2: np.ndarray, mas
         Iteration limit (stops early when the point map stops changing).
     orthogonal : bool
         Project each map to the nearest orthogonal matrix (needs ``k1 == k2``).
+    faces_1, faces_2 : (m, 3) int64, optional
+        See :func:`p2p_from_fmap` (mesh-guided search on large meshes).
     blas_threads : int or None
 
     Returns
@@ -1388,14 +1394,15 @@ def spectral_icp(C_21: np.ndarray, evecs_1: np.ndarray, evecs_2: np.ndarray, mas
         raise InputError("C_21", f"must be square for orthogonal ICP, got {C.shape}")
     e1, e2 = _evecs("evecs_1", evecs_1, k1), _evecs("evecs_2", evecs_2, k2)
     M2 = _mass("mass_2", mass_2, e2.shape[0])
+    faces = _mesh_faces(faces_1, faces_2, e1.shape[0], e2.shape[0])
     it = 0
     with _blas(blas_threads):
-        p = _p2p(C, e1, e2)
+        p = _p2p(C, e1, e2, faces=faces)
         for it in range(1, int(n_iter) + 1):
-            C = e2.T @ (M2 @ e1[p])
+            C = e2.T @ _mass_times(M2, e1[p])
             if orthogonal:
                 C = nearest_orthogonal(C)
-            p_new = _p2p(C, e1, e2)
+            p_new = _p2p(C, e1, e2, faces=faces)
             done = np.array_equal(p_new, p)
             p = p_new
             if done:
