@@ -1,5 +1,6 @@
 """Where an unlandmarked build loses accuracy: 1 landmarked + 10 functional-map scans against
-11 landmarked scans, on built-in synthetic faces with ground-truth correspondence.
+11 landmarked scans, on built-in synthetic faces with ground-truth correspondence (or, with
+``--ict``, on remeshed ICT-FaceKit identities: table 1 only).
 
 Prints three tables:
 
@@ -8,10 +9,11 @@ Prints three tables:
 3. the functional-map landmark error split into its part common to all scans (the mean error
    vector of each landmark over the 10 scans: a bias of the one reference) and the rest.
 
-Usage: python examples/bench_unlandmarked_build.py [--size 512] [--vertices 8000] [--out DIR]
+Usage: python examples/bench_unlandmarked_build.py [--size 512] [--vertices 8000] [--ict] [--out DIR]
 """
 
 import argparse
+import sys
 import tempfile
 import time
 from pathlib import Path
@@ -30,8 +32,11 @@ def main():
     ap.add_argument("--size", type=int, default=512)
     ap.add_argument("--vertices", type=int, default=8000)
     ap.add_argument("--seed", type=int, default=11)
+    ap.add_argument("--ict", action="store_true", help="ICT-FaceKit identities instead (15k vertices)")
     ap.add_argument("--out", type=Path, default=None, help="build folder (default: a temporary one)")
     args = ap.parse_args()
+    if args.ict:
+        return ict_builds(args)
     faces = synth.make_database(11, seed=args.seed, n_vertices=args.vertices, pose="random", atlas="shuffled")
     truth = [{"gt_s": f.st[:, 0], "gt_t": f.st[:, 1]} for f in faces]
     cfg = BuildConfig(size=args.size, template_spacing=args.size / 256)
@@ -70,6 +75,34 @@ def main():
     print("\n3. functional-map landmark error (mm, canonical frame, 10 scans x 68 landmarks)")
     print(f"   mean |error| {np.linalg.norm(E, axis=2).mean():.2f};  common to all scans (|mean error vector| per "
           f"landmark) {np.linalg.norm(bias, axis=1).mean():.2f};  the rest {np.linalg.norm(E - bias, axis=2).mean():.2f}")
+
+
+def ict_builds(args):
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
+    import ict  # tests/ict.py
+
+    if not ict.DEFAULT.is_file():
+        print(f"ICT-FaceKit data not found at {ict.DEFAULT} (see ../shared/data/README.md); skipped")
+        return
+    data = ict.load_ict(ict.DEFAULT)
+    scans, truths = ict.make_ict_database(data, 11, seed=args.seed, identity_scale=1.5, n_vertices=15000,
+                                          texture_size=min(args.size, 2048))
+    attrs = [t.attributes() for t in truths]
+    cfg = BuildConfig(size=args.size, template_spacing=args.size / 256)
+    out = {}
+    with tempfile.TemporaryDirectory() as tmp:
+        root = args.out or Path(tmp)
+        for unl in (False, True):
+            sc = [s.replace(name=f"s{i}", landmarks=s.landmarks if (i == 0 or not unl) else None)
+                  for i, s in enumerate(scans)]
+            t = time.perf_counter()
+            res = build(sc, root / ("unlandmarked" if unl else "landmarked"), cfg, attributes=attrs)
+            out[unl] = (ict.correspondence_error(res), time.perf_counter() - t)
+    (e0, t0), (e1, t1) = out[False], out[True]
+    print(f"\nmodel correspondence error, 11 ICT-FaceKit identities, ~15k vertices, {args.size}²")
+    print(f"   11 landmarked:                 {e0.mean:.3f} / {e0.p95:.3f} mm  ({t0:.0f} s)")
+    print(f"   1 landmarked + 10 fmap scans:  {e1.mean:.3f} / {e1.p95:.3f} mm  ({t1:.0f} s)"
+          f"   ratio {e1.mean / e0.mean:.2f}")
 
 
 if __name__ == "__main__":

@@ -260,8 +260,10 @@ def load_image(path, *, channels=None) -> np.ndarray:
         native = next((t for t in (oiio.UINT8, oiio.UINT16) if spec.format == t), None)
         pixels = inp.read_image(0, 0, 0, spec.nchannels, native or oiio.FLOAT)
         if native is not None and pixels is not None:
-            top = 255.0 if native == oiio.UINT8 else 65535.0
-            pixels = (np.asarray(pixels, dtype=np.float64) / top).astype(np.float32)
+            top = 255 if native == oiio.UINT8 else 65535
+            # k -> float32(k / top), correctly rounded, by table lookup (one gather, no float64 copy)
+            lut = (np.arange(top + 1, dtype=np.float64) / top).astype(np.float32)
+            pixels = lut[np.asarray(pixels)]
         err = inp.geterror() if inp.has_error else ""
         if pixels is None or err:
             raise InputError(path, f"image data could not be decoded (truncated or corrupt?): "
@@ -515,7 +517,7 @@ def load_mesh(path, *, texture=None, landmarks=None, flip_v: bool = False,
 def _obj_lines(data: bytes, keyword: str) -> list[bytes]:
     """Contents of the ``keyword`` lines of normalised OBJ bytes (comments stripped)."""
     lines = re.findall(rb"\n" + keyword.encode() + rb"[ \t]+([^\n]*)", data)
-    if any(b"#" in s for s in lines):
+    if b"#" in b"".join(lines):
         lines = [s.split(b"#", 1)[0] for s in lines]
     return lines
 
