@@ -88,9 +88,10 @@ def test_build_with_one_landmarked_reference(tmp_path, gl_rasteriser):
         out[unl] = _gt_error(res)
     print(f"\nbuild, landmarked: {out[False].mean:.3f} mm; 1 landmarked + {len(faces) - 1} functional-map: "
           f"{out[True].mean:.3f} mm (ratio {out[True].mean / out[False].mean:.2f})")
-    # measured 0.922 vs 0.570 mm (1.62x): ZoomOut-refined maps, barycentric landmark transfer,
+    # measured 0.926 vs 0.570 mm (1.62x): ZoomOut-refined maps, barycentric landmark transfer,
     # a first flow round onto the landmarked scan and a second pass from the re-read landmarks
-    # (1.29 mm = 2.3x with one pass of flow onto the mean of all scans)
+    # (1.29 mm = 2.3x with one pass of flow onto the mean of all scans). The rest is near the
+    # landmarks, exact in the landmarked build (examples/bench_unlandmarked_build.py)
     assert out[True].mean < 1.0 and out[True].mean < 1.75 * out[False].mean
     # the transferred landmarks are cached: a re-run recomputes nothing
     scans = [f.mesh.replace(name=f"f{i}", landmarks=f.mesh.landmarks if i == 0 else None)
