@@ -468,6 +468,24 @@ def test_mesh_guided_p2p_matches_exact_nearest_neighbours(two_faces, monkeypatch
         fm.p2p_from_fmap(C, s1.b.evecs, s2.b.evecs, faces_1=s1.f)
 
 
+def test_mesh_guided_p2p_handles_disconnected_pieces(two_faces, monkeypatch):
+    """Vertices in pieces of mesh 2 that hold no seed vertex are matched exactly."""
+    s1, s2 = two_faces
+    C = fmap(s1, s2)
+    rng = np.random.default_rng(4)
+    n2 = len(s2.v)
+    # two small separate pieces (a triangle and a quad) with embeddings copied from random vertices
+    src = rng.choice(n2, 7, replace=False)
+    e2 = np.vstack([s2.b.evecs, s2.b.evecs[src] + 1e-4 * rng.standard_normal((7, s2.b.evecs.shape[1]))])
+    f2 = np.vstack([s2.f, [[n2, n2 + 1, n2 + 2]], [[n2 + 3, n2 + 4, n2 + 5], [n2 + 3, n2 + 5, n2 + 6]]])
+    exact = fm.p2p_from_fmap(C, s1.b.evecs, e2)
+    monkeypatch.setattr(fm, "_GRAPH_PAIRS", 0)
+    guided = fm.p2p_from_fmap(C, s1.b.evecs, e2, faces_1=s1.f, faces_2=f2)
+    assert guided.shape == (n2 + 7,)
+    assert np.array_equal(guided[n2:], exact[n2:])
+    assert np.mean(guided == exact) > 0.97
+
+
 # --------------------------------------------------------------------------- validation
 
 def test_bad_inputs_name_the_argument(same_face):
