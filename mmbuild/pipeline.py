@@ -716,8 +716,10 @@ def _feature_control_points(scans, idx, good, trusted, lm_px, ref_lm, transferre
         loaded = {}
 
         def get(j):
+            # the last two scans stay loaded: scan t of one 3-cycle is scan s of the next
             if j not in loaded:
-                loaded.clear()  # at most two scans' images besides the reference
+                if len(loaded) >= 2:
+                    del loaded[next(iter(loaded))]
                 loaded[j] = scan(j)
             return loaded[j]
 

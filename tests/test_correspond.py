@@ -123,7 +123,7 @@ def test_feature_matches_sharpen_a_build_of_one_person(tmp_path, gl_rasteriser, 
               if "control points" in r.getMessage()]
     print("\none person, 6 expressions: " + ", ".join(f"{k} {v:.3f} mm" for k, v in err.items())
           + f"; control points per scan {counts}")
-    # measured 0.743 / 0.694 / 0.533 mm; 64-425 control points per scan
+    # measured 0.743 / 0.639 / 0.472 mm; 283-419 control points per scan
     assert len(counts) == 5 and min(counts) >= 30
     assert err["fmaps+matches"] < 0.85 * err["fmaps"] and err["fmaps+matches"] < err["landmarked"]
 
