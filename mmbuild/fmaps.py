@@ -1053,13 +1053,18 @@ def _adjacency(faces: np.ndarray, n: int) -> sp.csr_matrix:
     return ((A + A.T) > 0).astype(np.float64).tocsr()
 
 
-def _neighbour_table(A: sp.csr_matrix) -> np.ndarray:
-    """(n, max degree) vertex neighbours, rows padded with the vertex itself."""
+def _neighbour_table(A: sp.csr_matrix, max_degree: int = 32) -> np.ndarray:
+    """(n, d) vertex neighbours, rows padded with the vertex itself; d = the largest degree,
+    at most ``max_degree`` (a fan vertex of a filled hole keeps only its first neighbours,
+    so the table cannot grow to n x n)."""
     n = A.shape[0]
     deg = np.diff(A.indptr)
-    table = np.repeat(np.arange(n, dtype=np.int64)[:, None], max(int(deg.max(initial=0)), 1), axis=1)
+    width = int(min(max(int(deg.max(initial=0)), 1), max_degree))
+    table = np.repeat(np.arange(n, dtype=np.int64)[:, None], width, axis=1)
     rows = np.repeat(np.arange(n), deg)
-    table[rows, np.arange(A.nnz) - np.repeat(A.indptr[:-1], deg)] = A.indices
+    pos = np.arange(A.nnz) - np.repeat(A.indptr[:-1], deg)
+    keep = pos < width
+    table[rows[keep], pos[keep]] = A.indices[keep]
     return table
 
 
