@@ -55,6 +55,7 @@ from __future__ import annotations
 import logging
 import time
 from dataclasses import dataclass
+from functools import cached_property
 from typing import Sequence
 
 import numpy as np
@@ -1092,7 +1093,36 @@ def _descend(points, queries, table, start, block=8192):
     return cur, d
 
 
-def _graph_nn(points, queries, faces_points, faces_queries):
+class _Guide:
+    """What the mesh-guided search needs of one mesh, built on first use and reused by every
+    point map between the same meshes (ZoomOut and spectral ICP iterate many)."""
+
+    def __init__(self, faces: np.ndarray, n: int):
+        self.faces, self.n = faces, n
+
+    @cached_property
+    def adjacency(self) -> sp.csr_matrix:
+        return _adjacency(self.faces, self.n)
+
+    @cached_property
+    def table(self) -> np.ndarray:
+        return _neighbour_table(self.adjacency)
+
+    @cached_property
+    def seeding(self):
+        """``(seeds, seed_of)``: every ``_GRAPH_STEP``-th vertex, and for each vertex the
+        position in ``seeds`` of its graph-nearest seed (-1: a piece without one)."""
+        from scipy.sparse.csgraph import dijkstra
+
+        seeds = np.arange(0, self.n, _GRAPH_STEP)
+        _, _, source = dijkstra(self.adjacency, indices=seeds, min_only=True, return_predecessors=True,
+                                unweighted=True)
+        where = np.full(self.n, -1, dtype=np.int64)
+        where[seeds] = np.arange(seeds.size)
+        return seeds, np.where(source >= 0, where[np.maximum(source, 0)], -1)
+
+
+def _graph_nn(points, queries, guide_points: _Guide, guide_queries: _Guide):
     """Nearest rows of ``points`` for the rows of ``queries``, guided by the two meshes.
 
     Both point sets are vertex embeddings of meshes whose point map is continuous, so a
@@ -1103,59 +1133,53 @@ def _graph_nn(points, queries, faces_points, faces_queries):
     a query whose nearest point lies in another basin of the embedding distance keeps a
     local minimum (0.7 % of the queries on 50k-vertex face scans, 0.015 mm mean shift).
     """
-    from scipy.sparse.csgraph import dijkstra
-
     n_q = queries.shape[0]
     points = np.ascontiguousarray(points)
     queries = np.ascontiguousarray(queries)
-    table_p = _neighbour_table(_adjacency(faces_points, points.shape[0]))
-    A_q = _adjacency(faces_queries, n_q)
-    seeds = np.arange(0, n_q, _GRAPH_STEP)
+    seeds, seed_of = guide_queries.seeding
     seed_match, _ = _nn(points, queries[seeds])
-    _, _, source = dijkstra(A_q, indices=seeds, min_only=True, return_predecessors=True, unweighted=True)
-    where = np.full(n_q, -1, dtype=np.int64)
-    where[seeds] = np.arange(seeds.size)
-    unreached = source < 0  # a piece of the query mesh without a seed: match it exactly
+    unreached = seed_of < 0  # a piece of the query mesh without a seed: match it exactly
     start = np.zeros(n_q, dtype=np.int64)
-    start[~unreached] = seed_match[where[source[~unreached]]]
+    start[~unreached] = seed_match[seed_of[~unreached]]
     if unreached.any():
         start[unreached] = _nn(points, queries[unreached])[0]
-    cur, d = _descend(points, queries, table_p, start)
+    cur, d = _descend(points, queries, guide_points.table, start)
     # one propagation sweep: a neighbour's match may sit in a better basin
-    cand = cur[_neighbour_table(A_q)]
+    cand = cur[guide_queries.table]
     diff = queries[:, None, :] - points[cand]
     dc = np.einsum("ijk,ijk->ij", diff, diff)
     b = dc.argmin(axis=1)
     better = dc[np.arange(n_q), b] < d
     cur = np.where(better, cand[np.arange(n_q), b], cur)
-    cur, d = _descend(points, queries, table_p, cur)
+    cur, d = _descend(points, queries, guide_points.table, cur)
     return cur, np.sqrt(d)
 
 
-def _nearest(points, queries, faces_points=None, faces_queries=None):
-    if (faces_points is not None and faces_queries is not None
+def _nearest(points, queries, guide_points=None, guide_queries=None):
+    if (guide_points is not None and guide_queries is not None
             and points.shape[0] * queries.shape[0] > _GRAPH_PAIRS):
-        return _graph_nn(points, queries, faces_points, faces_queries)
+        return _graph_nn(points, queries, guide_points, guide_queries)
     return _nn(points, queries)
 
 
-def _p2p(C, e1, e2, mutual=False, adjoint=False, faces=(None, None)):
+def _p2p(C, e1, e2, mutual=False, adjoint=False, guides=(None, None)):
     emb1, emb2 = (e1[:, :C.shape[1]], e2[:, :C.shape[0]] @ C) if adjoint else \
         (e1[:, :C.shape[1]] @ C.T, e2[:, :C.shape[0]])
-    p2p_21, _ = _nearest(emb1, emb2, faces[0], faces[1])
+    p2p_21, _ = _nearest(emb1, emb2, guides[0], guides[1])
     if mutual:
-        p2p_12, _ = _nearest(emb2, emb1, faces[1], faces[0])
+        p2p_12, _ = _nearest(emb2, emb1, guides[1], guides[0])
         p2p_21 = np.where(p2p_12[p2p_21] == np.arange(p2p_21.size), p2p_21, -1)
     return p2p_21
 
 
-def _mesh_faces(faces_1, faces_2, n1, n2):
+def _guides(faces_1, faces_2, n1, n2):
+    """The two meshes' :class:`_Guide` (``(None, None)`` without faces)."""
     if (faces_1 is None) != (faces_2 is None):
         raise InputError("faces_1" if faces_1 is None else "faces_2",
                          "must be given together with the other mesh's faces (or neither)")
     if faces_1 is None:
         return None, None
-    return _faces("faces_1", faces_1, n1), _faces("faces_2", faces_2, n2)
+    return _Guide(_faces("faces_1", faces_1, n1), n1), _Guide(_faces("faces_2", faces_2, n2), n2)
 
 
 def p2p_from_fmap(C_21: np.ndarray, evecs_1: np.ndarray, evecs_2: np.ndarray, *,
@@ -1202,9 +1226,9 @@ def p2p_from_fmap(C_21: np.ndarray, evecs_1: np.ndarray, evecs_2: np.ndarray, *,
     """
     C = _fmap("C_21", C_21)
     e1, e2 = _evecs("evecs_1", evecs_1, C.shape[1]), _evecs("evecs_2", evecs_2, C.shape[0])
-    faces = _mesh_faces(faces_1, faces_2, e1.shape[0], e2.shape[0])
+    guides = _guides(faces_1, faces_2, e1.shape[0], e2.shape[0])
     with _blas(blas_threads):
-        return _p2p(C, e1, e2, mutual, adjoint, faces)
+        return _p2p(C, e1, e2, mutual, adjoint, guides)
 
 
 def mutual_nearest(C_21: np.ndarray, evecs_1: np.ndarray, evecs_2: np.ndarray, *,
@@ -1330,7 +1354,7 @@ def zoomout(C_21: np.ndarray, evecs_1: np.ndarray, evecs_2: np.ndarray, mass_2, 
     """
     C = _fmap("C_21", C_21)
     e1, e2 = _evecs("evecs_1", evecs_1), _evecs("evecs_2", evecs_2)
-    faces = _mesh_faces(faces_1, faces_2, e1.shape[0], e2.shape[0])
+    guides = _guides(faces_1, faces_2, e1.shape[0], e2.shape[0])
     if k_final is None:
         k_final = min(e1.shape[1], e2.shape[1])
     k_final = _check_k(k_final)
@@ -1353,7 +1377,7 @@ def zoomout(C_21: np.ndarray, evecs_1: np.ndarray, evecs_2: np.ndarray, mass_2, 
         while True:
             kn2, kn1 = min(C.shape[0] + step, k_final), min(C.shape[1] + step, k_final)
             if sub is None:
-                p = _p2p(C, e1, e2, faces=faces)
+                p = _p2p(C, e1, e2, guides=guides)
                 C = e2[:, :kn2].T @ _mass_times(M2, e1[p, :kn1])
             else:
                 sub1, sub2, w = sub
@@ -1363,7 +1387,7 @@ def zoomout(C_21: np.ndarray, evecs_1: np.ndarray, evecs_2: np.ndarray, mass_2, 
             it += 1
             if C.shape == (k_final, k_final):
                 break
-        p2p = _p2p(C, e1, e2, faces=faces)
+        p2p = _p2p(C, e1, e2, guides=guides)
     return Refinement(C, p2p, it)
 
 
@@ -1399,15 +1423,15 @@ def spectral_icp(C_21: np.ndarray, evecs_1: np.ndarray, evecs_2: np.ndarray, mas
         raise InputError("C_21", f"must be square for orthogonal ICP, got {C.shape}")
     e1, e2 = _evecs("evecs_1", evecs_1, k1), _evecs("evecs_2", evecs_2, k2)
     M2 = _mass("mass_2", mass_2, e2.shape[0])
-    faces = _mesh_faces(faces_1, faces_2, e1.shape[0], e2.shape[0])
+    guides = _guides(faces_1, faces_2, e1.shape[0], e2.shape[0])
     it = 0
     with _blas(blas_threads):
-        p = _p2p(C, e1, e2, faces=faces)
+        p = _p2p(C, e1, e2, guides=guides)
         for it in range(1, int(n_iter) + 1):
             C = e2.T @ _mass_times(M2, e1[p])
             if orthogonal:
                 C = nearest_orthogonal(C)
-            p_new = _p2p(C, e1, e2, faces=faces)
+            p_new = _p2p(C, e1, e2, guides=guides)
             done = np.array_equal(p_new, p)
             p = p_new
             if done:
