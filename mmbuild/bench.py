@@ -114,12 +114,13 @@ def _correspond_rows(rows, base, n_vertices, repeats):
     _row(rows, "LB basis k=60 + all candidate functions, per scan", n, "",
          (time.perf_counter() - t) / 2, base)
     (b1, F1), (b2, F2) = ((sp.basis, sp.F) for sp in specs)
-    C = pairwise_map(b1.evals, b1.evecs, b1.mass, F1, b2.evals, b2.evecs, b2.mass, F2, k=30,
-                     faces_1=meshes[0].faces, faces_2=meshes[1].faces)
-    _row(rows, "pairwise map 30x30 (equation 8 + orientation)", n, "", _median_time(
-        lambda: pairwise_map(b1.evals, b1.evecs, b1.mass, F1, b2.evals, b2.evecs, b2.mass, F2, k=30,
-                             faces_1=meshes[0].faces, faces_2=meshes[1].faces), repeats), base)
     faces = {"faces_1": meshes[0].faces, "faces_2": meshes[1].faces}
+
+    def pair():
+        return pairwise_map(b1.evals, b1.evecs, b1.mass, F1, b2.evals, b2.evecs, b2.mass, F2, k=30, **faces)
+
+    C = pair()
+    _row(rows, "pairwise map 30x30 (equation 8 + orientation)", n, "", _median_time(pair, repeats), base)
     _row(rows, "point-to-point (mesh-guided nearest neighbours)", n, "",
          _median_time(lambda: p2p_from_fmap(C, b1.evecs, b2.evecs, **faces), repeats), base)
     _row(rows, "point-to-point (exact nearest neighbours, KD-tree)", n, "",

@@ -473,30 +473,31 @@ def build(scans, out, config: BuildConfig | None = None, *, attributes=None, pro
                                             transferred, layout, size, out, cfg, bar, rasteriser)
         work = {j: out / "cache" / good[j] / "map-work.npy" for j in range(n)}
         lm_cur = lm_px.copy()
+        use_flow = cfg.flow and cfg.flow_rounds > 0
         # more passes only help scans whose landmarks came from functional maps
-        passes = cfg.align_passes if cfg.flow and cfg.flow_rounds > 0 and not trusted.all() else 1
+        passes = cfg.align_passes if use_flow and not trusted.all() else 1
+
+        def load(j):
+            im = uv(j)
+            return flow_feature(im.texture, im.normals, channels=cfg.flow_channels,
+                                curvature=im.extras.get("_mean_curvature")), im.mask
+
+        flow_kwargs = {"method": cfg.flow_method, "preset": cfg.flow_preset,
+                       "max_flow_px": cfg.flow_max * cfg.size * cfg.flow_scale,
+                       "smooth": cfg.flow_smooth * cfg.size * cfg.flow_scale}
+        target = trusted if cfg.flow_target == "landmarked" and trusted.any() else None
         for p in range(passes):
             for j in bar(range(n), desc="tps" if passes == 1 else f"tps {p + 1}/{passes}"):
                 m = tps_map(lm_cur[j], ref_lm, size, regularisation=cfg.tps_regularisation, stride=cfg.tps_stride,
                             extra=extra.get(j))
                 save_npy(work[j], m)
-            if not (cfg.flow and cfg.flow_rounds > 0):
+            if not use_flow:
                 break
-
-            def load(j):
-                im = uv(j)
-                return flow_feature(im.texture, im.normals, channels=cfg.flow_channels,
-                                    curvature=im.extras.get("_mean_curvature")), im.mask
-
             history += groupwise_flow(n, load, lambda j: np.load(work[j], allow_pickle=False),
                                       lambda j, m: save_npy(work[j], m), rounds=cfg.flow_rounds,
-                                      scale=cfg.flow_scale, flow_kwargs={"method": cfg.flow_method, "preset": cfg.flow_preset,
-                                                   "max_flow_px": cfg.flow_max * cfg.size * cfg.flow_scale,
-                                                   "smooth": cfg.flow_smooth * cfg.size * cfg.flow_scale},
+                                      scale=cfg.flow_scale, flow_kwargs=flow_kwargs,
                                       anchors=(ref_lm, lm_cur, trusted) if cfg.flow_anchor else None,
-                                      target_scans=trusted if cfg.flow_target == "landmarked" and trusted.any()
-                                      else None, target_rounds=cfg.flow_target_rounds,
-                                      progress=bar)
+                                      target_scans=target, target_rounds=cfg.flow_target_rounds, progress=bar)
             if p + 1 < passes:
                 # functional-map landmarks re-read from the aligned maps: where the
                 # reference landmarks land in each scan after the flow
