@@ -282,5 +282,5 @@ def run_bench(*, quick: bool = False, sizes=None, vertices=None, repeats: int | 
     lines = [f"baseline (np.sort of 2^20 float64): {base * 1e3:.1f} ms; medians of {repeats} run(s)", "",
              "| stage | vertices | size | seconds | × baseline |", "|---|---|---|---|---|"]
     for stage, n, size, sec, ratio in rows:
-        lines.append(f"| {stage} | {n} | {size} | {sec:.3f} | {ratio:.1f} |")
+        lines.append(f"| {stage} | {n} | {size} | {sec:.4g} | {ratio:.4g} |")
     return "\n".join(lines)

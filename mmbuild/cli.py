@@ -17,6 +17,8 @@ import sys
 import time
 from pathlib import Path
 
+from mmbuild.mesh import InputError
+
 log = logging.getLogger("mmbuild.cli")
 
 
@@ -36,41 +38,85 @@ def _write_failed(out: Path, failed: list) -> None:
         path.unlink()
 
 
+def output_folder(path) -> Path:
+    """Create (if needed) and return a writable output folder, or raise an InputError naming it."""
+    import os
+
+    from mmbuild.mesh import InputError
+
+    out = Path(path)
+    if out.exists() and not out.is_dir():
+        raise InputError(out, "exists and is not a folder (-o/--output must name a folder)")
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise InputError(out, f"cannot be created ({exc.strerror or exc})") from None
+    if not os.access(out, os.W_OK | os.X_OK):
+        raise InputError(out, "is not writable")
+    return out
+
+
+def mesh_paths(paths) -> list:
+    """The mesh files among ``paths`` (a shell glob also matches sidecars: those are skipped)."""
+    from mmbuild.io import LANDMARK_SIDECAR_SUFFIXES, MESH_SUFFIXES
+
+    keep = []
+    for p in map(Path, paths):
+        if p.suffix.lower() in MESH_SUFFIXES or p.is_dir():
+            keep.append(p)
+        elif p.name.lower().endswith(LANDMARK_SIDECAR_SUFFIXES + (".mtl", ".png", ".jpg", ".jpeg", ".exr", ".tif",
+                                                                   ".tiff", ".json", ".csv", ".toml", ".npz")):
+            log.info("%s: not a mesh file; skipped", p)
+        else:
+            keep.append(p)  # an unknown suffix: the loader says what is wrong with it
+    return keep
+
+
 def unwrap_files(paths, out, *, projection="cylindrical", size=1024, orientation="auto",
-                 texture=None, flip_v=False, quiet=False) -> tuple[list, list]:
+                 texture=None, flip_v=None, allow_outside=False, quiet=False) -> tuple[list, list]:
     """Unwrap scan files into ``out``; returns (written json paths, failures)."""
+    from mmbuild.checks import check_scan
     from mmbuild.io import load_mesh
-    from mmbuild.mesh import MmbuildError
+    from mmbuild.pipeline import SCAN_FAULTS
     from mmbuild.rasterise import UVRasteriser
+    from mmbuild.scans import find_texture
     from mmbuild.uvmap import save_uv_images, unwrap_scan
 
-    out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
+    out = output_folder(out)
     done, failed = [], []
     with UVRasteriser() as rast:
         for p in _progress(paths, "unwrap", quiet=quiet):
             try:
-                mesh = load_mesh(p, texture=texture, flip_v=flip_v)
+                mesh = load_mesh(p, texture=texture, flip_v=flip_v, allow_outside=allow_outside,
+                                 fallback_texture=None if texture is not None else find_texture(p))
+                mesh = check_scan(mesh, n_landmarks=68, units=None)[0]
                 images = unwrap_scan(mesh, projection=projection, size=size, orientation=orientation,
                                      rasteriser=rast)
+                if not images.mask.any():
+                    raise InputError(p, "covers no pixel of the UV image (landmarks or placement wrong?)")
                 files = save_uv_images(out, images)
                 done.append(files["json"])
                 log.info("%s: %.1f%% covered, %.2f%% folded", p, 100 * images.mask.mean(),
                          100 * images.fold_fraction)
-            except (MmbuildError, ValueError, OSError) as exc:
-                log.error("skipping %s: %s", p, exc)
+            except SCAN_FAULTS as exc:
+                log.error("skipping %s", exc if str(p) in str(exc) else f"{p}: {exc}")
                 failed.append({"scan": str(p), "error": str(exc)})
     _write_failed(out, failed)
     return done, failed
 
 
 def _cmd_unwrap(args) -> int:
-    done, failed = unwrap_files(args.scans, args.output, projection=args.projection, size=args.size,
+    from mmbuild.mesh import InputError
+
+    paths = mesh_paths(args.scans)
+    if not paths:
+        raise InputError(args.scans[0], "no mesh files among the arguments (OBJ, PLY, GLB/glTF, OFF)")
+    done, failed = unwrap_files(paths, args.output, projection=args.projection, size=args.size,
                                 orientation=args.orientation, texture=args.texture, flip_v=args.flip_v,
-                                quiet=args.quiet)
+                                allow_outside=args.allow_outside_paths, quiet=args.quiet)
     print(f"unwrapped {len(done)} scan(s) into {args.output}" +
           (f"; {len(failed)} failed (see {Path(args.output) / 'failed.json'})" if failed else ""))
-    return 0 if done or not failed else 1
+    return 0 if not failed else 1
 
 
 def write_synthetic(out, *, n=5, n_vertices=30000, seed=0, mouth_hole=False, noise_mm=0.0,
@@ -81,8 +127,13 @@ def write_synthetic(out, *, n=5, n_vertices=30000, seed=0, mouth_hole=False, noi
     from mmbuild.io import save_landmarks, save_mesh_obj
     from mmbuild.synth import make_face
 
-    out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
+    if not 1 <= int(n) <= 100000:
+        raise InputError("-n", f"must be between 1 and 100000 scans, got {n}")
+    if not 1000 <= int(n_vertices) <= 5_000_000:
+        raise InputError("--vertices", f"must be between 1000 and 5000000, got {n_vertices}")
+    if not (0 <= float(noise_mm) <= 10):
+        raise InputError("--noise", f"must be between 0 and 10 mm, got {noise_mm}")
+    out = output_folder(out)
     rng = np.random.default_rng(seed)
     paths = []
     for i in _progress(range(n), "synth", quiet=quiet):
@@ -125,20 +176,25 @@ def _build_config(args):
     """Resolve the build configuration: defaults < TOML file < command-line flags."""
     import tomllib
 
-    from mmbuild.mesh import InputError
     from mmbuild.pipeline import BuildConfig
 
     opts = {}
     if args.config is not None:
         try:
-            opts = tomllib.loads(Path(args.config).read_text())
+            opts = tomllib.loads(Path(args.config).read_bytes().decode("utf-8"))
         except FileNotFoundError:
             raise InputError(args.config, "configuration file not found") from None
+        except IsADirectoryError:
+            raise InputError(args.config, "is a folder, not a TOML file") from None
+        except UnicodeDecodeError:
+            raise InputError(args.config, "is not a UTF-8 text file") from None
         except tomllib.TOMLDecodeError as exc:
             raise InputError(args.config, f"is not valid TOML ({exc})") from None
         opts = opts.get("build", opts)
+        if not isinstance(opts, dict):
+            raise InputError(args.config, "[build] must be a table of options")
     for key in ("projection", "size", "flow_rounds", "template_spacing", "n_components", "variance_fraction",
-                "template", "feature_matches"):
+                "template", "feature_matches", "units", "allow_outside_paths"):
         val = getattr(args, key, None)
         if val is not None:
             opts[key] = val
@@ -161,85 +217,121 @@ def _report_build(res, out: Path) -> None:
 def _cmd_build(args) -> int:
     from mmbuild.pipeline import build, discover_scans
 
-    cfg = _build_config(args)
-    res = build(discover_scans(args.scans_dir), args.output, cfg, progress=not args.quiet)
+    cfg = _build_config(args)  # a bad option is refused before any scan is read
+    out = output_folder(args.output)
+    res = build(discover_scans(args.scans_dir), out, cfg, progress=not args.quiet)
     _report_build(res, Path(args.output))
     return 0
 
 
 def _cmd_correspond(args) -> int:
     """Functional maps from the first landmarked scan to every scan without landmarks."""
+    from mmbuild.checks import check_scan
     from mmbuild.correspond import spectrum, transfer_landmarks
-    from mmbuild.io import find_landmarks, load_mesh, save_landmarks
-    from mmbuild.pipeline import discover_scans
+    from mmbuild.io import save_landmarks, save_npy
+    from mmbuild.pipeline import SCAN_FAULTS, discover_scans
+    from mmbuild.scans import has_landmarks, load_source
 
     scans = discover_scans(args.scans_dir)
-    refs = [p for p in scans if find_landmarks(p) is not None]
-    if not refs:
-        print(f"mmbuild: error: no scan in {args.scans_dir} has landmarks (one landmarked reference is needed)",
-              file=sys.stderr)
-        return 2
-    ref_path = refs[0]
-    todo = [p for p in scans if p not in refs] if not args.all else [p for p in scans if p != ref_path]
-    out = Path(args.output)
-    out.mkdir(parents=True, exist_ok=True)
-    ref = load_mesh(ref_path)
-    cache = out / "eigenbasis"
-    meshes = [load_mesh(p, landmarks=False) for p in _progress(todo, "load", quiet=args.quiet)]
-    specs = [spectrum(m, cache_dir=cache) for m in _progress([ref] + meshes, "spectra", quiet=args.quiet)]
-    mode = "groupwise" if args.groupwise else "pairwise"
-    if mode == "groupwise":
-        res = transfer_landmarks(ref, meshes, k=args.k, mode=mode, orthonormal=args.orthonormal,
-                                 refine=args.refine, spectra=specs)
-    else:
-        res = []
-        for m, sp in _progress(list(zip(meshes, specs[1:])), "maps", quiet=args.quiet):
-            res += transfer_landmarks(ref, [m], k=args.k, refine=args.refine, spectra=[specs[0], sp])
-    from mmbuild.io import save_npy
+    out = output_folder(args.output)
+    failed = []
 
-    for p, r in zip(todo, res):
-        save_landmarks(out / f"{p.stem}.ljson", r.landmarks)
-        save_npy(out / f"{p.stem}.fmap.npy", r.C_rs)
-        save_npy(out / f"{p.stem}.p2p.npy", r.p2p_rs)
-    print(f"{mode} functional maps from {ref_path.name} to {len(todo)} scan(s): landmarks (.ljson), "
-          f"maps C_rs (.fmap.npy) and point maps p2p_rs (.p2p.npy) in {out}")
-    return 0
+    def skip(src, exc):
+        log.error("skipping %s: %s", src.path, exc)
+        failed.append({"scan": str(src.path), "error": str(exc)})
+
+    marked = {}
+    for src in scans:
+        try:
+            marked[src.path] = has_landmarks(src)
+        except SCAN_FAULTS as exc:
+            skip(src, exc)
+    ref = ref_src = None
+    for src in (s for s in scans if marked.get(s.path)):
+        try:
+            ref = check_scan(load_source(src), n_landmarks=68, units=None)[0]
+            ref_src = src
+            break
+        except SCAN_FAULTS as exc:
+            skip(src, exc)
+    if ref is None:
+        _write_failed(out, failed)
+        raise InputError(args.scans_dir, "no scan in it has usable landmarks (one landmarked reference is needed)")
+    todo = [s for s in scans if s.path in marked and s is not ref_src and (args.all or not marked[s.path])]
+    cache = out / "eigenbasis"
+    meshes, specs, ok = [], [], []
+    ref_spec = spectrum(ref, cache_dir=cache)
+    for src in _progress(todo, "spectra", quiet=args.quiet):
+        try:
+            m = check_scan(load_source(src, landmarks=False), n_landmarks=None, units=None)[0]
+            specs.append(spectrum(m, cache_dir=cache))
+            meshes.append(m)
+            ok.append(src)
+        except SCAN_FAULTS as exc:
+            skip(src, exc)
+    mode = "groupwise" if args.groupwise else "pairwise"
+    res = []
+    if mode == "groupwise" and meshes:
+        res = transfer_landmarks(ref, meshes, k=args.k, mode=mode, orthonormal=args.orthonormal,
+                                 refine=args.refine, spectra=[ref_spec] + specs)
+    elif meshes:
+        done = []
+        for src, m, sp in _progress(list(zip(ok, meshes, specs)), "maps", quiet=args.quiet):
+            try:
+                res += transfer_landmarks(ref, [m], k=args.k, refine=args.refine, spectra=[ref_spec, sp])
+                done.append(src)
+            except SCAN_FAULTS as exc:
+                skip(src, exc)
+        ok = done
+    for src, r in zip(ok, res):
+        save_landmarks(out / f"{src.name}.ljson", r.landmarks)
+        save_npy(out / f"{src.name}.fmap.npy", r.C_rs)
+        save_npy(out / f"{src.name}.p2p.npy", r.p2p_rs)
+    _write_failed(out, failed)
+    print(f"{mode} functional maps from {ref_src.path.name} to {len(ok)} scan(s): landmarks (.ljson), "
+          f"maps C_rs (.fmap.npy) and point maps p2p_rs (.p2p.npy) in {out}" +
+          (f"; {len(failed)} failed (see {out / 'failed.json'})" if failed else ""))
+    return 0 if ok or not todo else 1
 
 
 def _cmd_fit(args) -> int:
     """Fit a built model to new landmarked scans."""
     import numpy as np
 
+    from mmbuild.checks import check_scan
     from mmbuild.export import load_statismo
     from mmbuild.fit import fit_scan, load_reference
-    from mmbuild.io import load_mesh, save_mesh_ply
-    from mmbuild.mesh import MmbuildError
+    from mmbuild.io import load_mesh, save_json, save_mesh_ply
+    from mmbuild.pipeline import SCAN_FAULTS
     from mmbuild.rasterise import UVRasteriser
-    from mmbuild.io import save_json
 
     model_dir = Path(args.model_dir)
+    if not model_dir.is_dir():
+        raise InputError(model_dir, "is not a build output folder")
     model = load_statismo(model_dir / "model.h5")
     ref = load_reference(model_dir)
-    out = Path(args.output)
-    out.mkdir(parents=True, exist_ok=True)
+    out = output_folder(args.output)
     failed = []
+    scans = mesh_paths(args.scans)
     with UVRasteriser() as rast:
-        for p in _progress(args.scans, "fit", quiet=args.quiet):
+        for p in _progress(scans, "fit", quiet=args.quiet):
             try:
-                res = fit_scan(model, ref, load_mesh(p, texture=args.texture), rasteriser=rast)
-            except (MmbuildError, ValueError, OSError) as exc:
-                log.error("skipping %s: %s", p, exc)
+                mesh = check_scan(load_mesh(p, texture=args.texture), n_landmarks=68, units=args.units)[0]
+                res = fit_scan(model, ref, mesh, rasteriser=rast, min_coverage=args.min_coverage)
+            except SCAN_FAULTS as exc:
+                log.error("skipping %s", exc if str(p) in str(exc) else f"{p}: {exc}")
                 failed.append({"scan": str(p), "error": str(exc)})
                 continue
             stem = Path(p).stem
             cols = None if res.colors is None else np.clip(res.colors, 0, 1)
             save_mesh_ply(out / f"{stem}.fit.ply", res.vertices, model.faces, colors=cols)
             save_json(out / f"{stem}.fit.json", {
-                "scan": str(p), "rms": res.rms, "coverage": float(res.present.mean()),
+                "scan": str(p), "rms_mm": res.rms, "coverage": float(res.present.mean()),
                 "alpha": res.alpha.tolist(), "beta": None if res.beta is None else res.beta.tolist()})
-            print(f"{p}: rms {res.rms:.3f}, {100 * res.present.mean():.1f}% of the template covered")
+            print(f"{p}: rms {res.rms:.3f} mm (fitted model to registered scan), "
+                  f"{100 * res.present.mean():.1f}% of the template covered")
     _write_failed(out, failed)
-    return 0 if len(failed) < len(args.scans) else 1
+    return 0 if not failed else 1
 
 
 def _cmd_bench(args) -> int:
@@ -249,111 +341,196 @@ def _cmd_bench(args) -> int:
     return 0
 
 
+class _Help(argparse.ArgumentDefaultsHelpFormatter, argparse.RawDescriptionHelpFormatter):
+    """Every option shows its default."""
+
+
+def _positive_int(lo: int, hi: int):
+    def parse(text: str) -> int:
+        try:
+            v = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
+        if not lo <= v <= hi:
+            raise argparse.ArgumentTypeError(f"must be between {lo} and {hi}, got {v}")
+        return v
+    return parse
+
+
+def _number(lo: float, hi: float):
+    def parse(text: str) -> float:
+        try:
+            v = float(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+        if not lo <= v <= hi:
+            raise argparse.ArgumentTypeError(f"must be between {lo:g} and {hi:g}, got {v:g}")
+        return v
+    return parse
+
+
 def build_parser() -> argparse.ArgumentParser:
     from mmbuild import __version__
 
-    p = argparse.ArgumentParser(prog="mmbuild", description="Build 3D morphable models from textured "
-                                "face scans by UV-space image warping.")
+    p = argparse.ArgumentParser(prog="mmbuild", formatter_class=_Help, description="Build 3D morphable models "
+                                "from textured face scans by UV-space image warping.")
     p.add_argument("--version", action="version", version=f"mmbuild {__version__}")
-    p.add_argument("-v", "--verbose", action="count", default=0, help="more log output (-vv: debug)")
+    p.add_argument("-v", "--verbose", action="count", default=0,
+                   help="more log output (-v: info, -vv: debug and tracebacks)")
     p.add_argument("-q", "--quiet", action="store_true", help="no progress bars")
-    sub = p.add_subparsers(dest="command", required=True)
+    sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
-    u = sub.add_parser("unwrap", help="scans -> contiguous UV shape/normal/mask/texture images")
-    u.add_argument("scans", nargs="+", type=Path, help="mesh files (OBJ, PLY, GLB/glTF, OFF)")
-    u.add_argument("-o", "--output", type=Path, required=True)
-    u.add_argument("--projection", choices=("cylindrical", "spherical"), default="cylindrical")
-    u.add_argument("--size", type=int, default=1024, help="UV image size in pixels (square)")
+    def command(name, help_text):
+        c = sub.add_parser(name, help=help_text, description=help_text, formatter_class=_Help)
+        # also accepted after the command (``mmbuild build DIR -o OUT -q``)
+        c.add_argument("-v", "--verbose", action="count", default=argparse.SUPPRESS,
+                       help="more log output (-v: info, -vv: debug and tracebacks)")
+        c.add_argument("-q", "--quiet", action="store_true", default=argparse.SUPPRESS, help="no progress bars")
+        return c
+
+    size = _positive_int(32, 8192)
+    u = command("unwrap", "scans -> contiguous UV shape/normal/mask/texture images")
+    u.add_argument("scans", nargs="+", type=Path,
+                   help="mesh files (OBJ, PLY, GLB/glTF, OFF); sidecar files matched by a glob are skipped")
+    u.add_argument("-o", "--output", type=Path, required=True, help="output folder")
+    u.add_argument("--projection", choices=("cylindrical", "spherical"), default="cylindrical",
+                   help="unwrapping projection")
+    u.add_argument("--size", type=size, default=1024, help="UV image size in pixels (square)")
     u.add_argument("--orientation", choices=("auto", "procrustes", "keep", "pca"), default="auto",
                    help="auto: Procrustes onto the canonical 68 landmarks when present, else keep")
-    u.add_argument("--texture", type=Path, default=None, help="texture image for scans without one")
-    u.add_argument("--flip-v", action="store_true",
-                   help="flip texture v (files whose UVs break their format's convention, e.g. "
-                        "the LeePerrySmith GLB)")
+    u.add_argument("--texture", type=Path, default=None,
+                   help="texture image for scans without one (default: the file's own, else a "
+                        "scan.png/scan.jpg beside the scan)")
+    u.add_argument("--flip-v", dest="flip_v", action=argparse.BooleanOptionalAction, default=None,
+                   help="flip texture v (default: only for a glTF mesh given a separate texture, read the "
+                        "three.js way, e.g. LeePerrySmith.glb + Map-COL.jpg)")
+    u.add_argument("--allow-outside-paths", dest="allow_outside_paths", action="store_true",
+                   help="follow texture/material paths that leave the scan's folder")
     u.set_defaults(func=_cmd_unwrap)
 
-    s = sub.add_parser("synth", help="write built-in synthetic textured faces with landmarks")
-    s.add_argument("-o", "--output", type=Path, required=True)
-    s.add_argument("-n", type=int, default=5)
-    s.add_argument("--vertices", type=int, default=30000)
-    s.add_argument("--seed", type=int, default=0)
-    s.add_argument("--mouth-hole", action="store_true")
-    s.add_argument("--noise", type=float, default=0.0, help="normal noise in mm")
+    s = command("synth", "write built-in synthetic textured faces with landmarks and ground truth")
+    s.add_argument("-o", "--output", type=Path, required=True, help="output folder")
+    s.add_argument("-n", type=_positive_int(1, 100000), default=5, help="number of scans")
+    s.add_argument("--vertices", type=_positive_int(1000, 5_000_000), default=30000, help="vertices per scan")
+    s.add_argument("--seed", type=int, default=0, help="random seed")
+    s.add_argument("--mouth-hole", action="store_true", help="open mouths (a hole between the lips)")
+    s.add_argument("--noise", type=_number(0, 10), default=0.0, help="normal noise in mm")
     s.set_defaults(func=_cmd_synth)
 
-    d = sub.add_parser("demo", help="run the pipeline on built-in synthetic faces")
-    d.add_argument("-o", "--output", type=Path, default=Path("demo_out"))
-    d.add_argument("-n", type=int, default=10)
-    d.add_argument("--vertices", type=int, default=20000)
-    d.add_argument("--size", type=int, default=512)
-    d.add_argument("--seed", type=int, default=0)
+    d = command("demo", "run the whole pipeline on built-in synthetic faces")
+    d.add_argument("-o", "--output", type=Path, default=Path("demo_out"), help="output folder")
+    d.add_argument("-n", type=_positive_int(2, 1000), default=10, help="number of scans")
+    d.add_argument("--vertices", type=_positive_int(1000, 5_000_000), default=20000, help="vertices per scan")
+    d.add_argument("--size", type=size, default=512, help="UV image size in pixels")
+    d.add_argument("--seed", type=int, default=0, help="random seed")
     d.set_defaults(func=_cmd_demo)
 
-    bd = sub.add_parser("build", help="a folder of landmarked textured scans -> morphable model")
-    bd.add_argument("scans_dir", type=Path)
-    bd.add_argument("-o", "--output", type=Path, required=True)
+    bd = command("build", "a folder of textured scans (landmarked or not) -> morphable model")
+    bd.add_argument("scans_dir", type=Path, help="folder of scans with sidecars, or with a scans.csv manifest")
+    bd.add_argument("-o", "--output", type=Path, required=True, help="output folder")
     bd.add_argument("--config", type=Path, default=None, help="TOML file with any BuildConfig option")
-    bd.add_argument("--projection", choices=("cylindrical", "spherical"), default=None)
-    bd.add_argument("--size", type=int, default=None, help="UV image size (default 1024)")
-    bd.add_argument("--flow-rounds", dest="flow_rounds", type=int, default=None)
+    bd.add_argument("--projection", choices=("cylindrical", "spherical"), default=None,
+                    help="unwrapping projection (default: cylindrical)")
+    bd.add_argument("--size", type=size, default=None, help="UV image size (default: 1024)")
+    bd.add_argument("--flow-rounds", dest="flow_rounds", type=_positive_int(0, 20), default=None,
+                    help="groupwise flow rounds (default: 3)")
     bd.add_argument("--no-flow", action="store_true", help="TPS alignment only")
-    bd.add_argument("--template-spacing", dest="template_spacing", type=float, default=None,
-                    help="template grid step in UV pixels")
+    bd.add_argument("--template-spacing", dest="template_spacing", type=_number(0.25, 256), default=None,
+                    help="template grid step in UV pixels (default: 4)")
     bd.add_argument("--template", type=str, default=None,
                     help="template mesh (with landmarks) whose topology the model takes")
     bd.add_argument("--feature-matches", dest="feature_matches", action="store_true", default=None,
                     help="SIFT feature matches with the landmarked reference as extra TPS control points "
                          "for scans landmarked by functional maps (several scans of one person)")
-    bd.add_argument("--n-components", dest="n_components", type=int, default=None)
-    bd.add_argument("--variance-fraction", dest="variance_fraction", type=float, default=None)
+    bd.add_argument("--n-components", dest="n_components", type=_positive_int(1, 100000), default=None,
+                    help="number of PCA components (default: by --variance-fraction)")
+    bd.add_argument("--variance-fraction", dest="variance_fraction", type=_number(1e-6, 1), default=None,
+                    help="variance kept by the PCA (default: 0.99)")
+    bd.add_argument("--units", choices=("mm", "auto"), default=None,
+                    help="mm: a scan not in millimetres is skipped ('looks like metres'); auto: rescaled "
+                         "(default: mm)")
+    bd.add_argument("--allow-outside-paths", dest="allow_outside_paths", action="store_true", default=None,
+                    help="follow texture/material paths that leave a scan's folder")
     bd.set_defaults(func=_cmd_build)
 
-    co = sub.add_parser("correspond", help="functional-map landmarks for scans without landmarks")
-    co.add_argument("scans_dir", type=Path)
-    co.add_argument("-o", "--output", type=Path, required=True)
+    co = command("correspond", "functional-map landmarks for scans without landmarks")
+    co.add_argument("scans_dir", type=Path, help="folder of scans, at least one with landmarks")
+    co.add_argument("-o", "--output", type=Path, required=True, help="output folder")
     g = co.add_mutually_exclusive_group()
-    g.add_argument("--pairwise", action="store_true", help="each scan against the reference (default)")
+    g.add_argument("--pairwise", action="store_true", help="each scan against the reference (the default)")
     g.add_argument("--groupwise", action="store_true", help="cycle-consistent maps over all scans")
     co.add_argument("--orthonormal", action="store_true", help="orthonormal groupwise maps")
-    co.add_argument("--refine", action=argparse.BooleanOptionalAction, default=None,
-                    help="ZoomOut refinement (default: on)")
-    co.add_argument("--k", type=int, default=30, help="functional map size")
+    co.add_argument("--refine", action=argparse.BooleanOptionalAction, default=True, help="ZoomOut refinement")
+    co.add_argument("--k", type=_positive_int(4, 500), default=30, help="functional map size")
     co.add_argument("--all", action="store_true", help="also map the other landmarked scans")
     co.set_defaults(func=_cmd_correspond)
 
-    ft = sub.add_parser("fit", help="fit a built model to new landmarked scans")
+    ft = command("fit", "fit a built model to new landmarked scans")
     ft.add_argument("model_dir", type=Path, help="a build output folder (model.h5 + template.npz)")
-    ft.add_argument("scans", nargs="+", type=Path)
-    ft.add_argument("-o", "--output", type=Path, required=True)
-    ft.add_argument("--texture", type=Path, default=None)
+    ft.add_argument("scans", nargs="+", type=Path, help="landmarked scan files")
+    ft.add_argument("-o", "--output", type=Path, required=True, help="output folder")
+    ft.add_argument("--texture", type=Path, default=None, help="texture image for scans without one")
+    ft.add_argument("--units", choices=("mm", "auto"), default="mm",
+                    help="mm: refuse a scan not in millimetres; auto: rescale it")
+    ft.add_argument("--min-coverage", dest="min_coverage", type=_number(0, 1), default=0.3,
+                    help="smallest fraction of the template a scan must cover to be fitted")
     ft.set_defaults(func=_cmd_fit)
 
-    b = sub.add_parser("bench", help="print a timing table of the pipeline stages")
+    b = command("bench", "print a timing table of the pipeline stages")
     b.add_argument("--quick", action="store_true", help="small sizes only (a smoke run)")
-    b.add_argument("--sizes", type=int, nargs="+", default=None)
-    b.add_argument("--vertices", type=int, nargs="+", default=None)
-    b.add_argument("--builds", type=int, nargs="*", default=None,
-                   help="whole builds of this many synthetic scans (default 20 100; none: skip)")
+    b.add_argument("--sizes", type=size, nargs="+", default=None, help="UV sizes (default: 512 1024)")
+    b.add_argument("--vertices", type=_positive_int(1000, 5_000_000), nargs="+", default=None,
+                   help="scan vertex counts (default: 50000 200000)")
+    b.add_argument("--builds", type=_positive_int(2, 100000), nargs="*", default=None,
+                   help="whole builds of this many synthetic scans (default: 20 100; none: skip)")
     b.set_defaults(func=_cmd_bench)
     return p
 
 
 def main(argv=None) -> int:
+    import warnings
+
     parser = build_parser()
     args = parser.parse_args(argv)
     level = logging.WARNING - 10 * min(args.verbose, 2)
-    logging.basicConfig(level=level, format="%(levelname)s %(name)s: %(message)s")
+    # the command's own handler on the package's logger (and on Python's warnings, so numpy's
+    # RuntimeWarnings are log lines shown with -v, not raw stderr), removed when it returns
+    handler = logging.StreamHandler(sys.stderr)
+    handler.setFormatter(logging.Formatter("%(levelname)s %(name)s: %(message)s"))
+    loggers = [(logging.getLogger("mmbuild"), level), (logging.getLogger("py.warnings"),
+                                                       logging.INFO if args.verbose else logging.ERROR)]
+    saved = [(lg, lg.level) for lg, _ in loggers]
+    for lg, lv in loggers:
+        lg.addHandler(handler)
+        lg.setLevel(lv)
     try:
-        return int(args.func(args) or 0)
+        from tqdm.contrib.logging import logging_redirect_tqdm
+
+        logging.captureWarnings(True)
+        with warnings.catch_warnings(), logging_redirect_tqdm([lg for lg, _ in loggers]):
+            warnings.simplefilter("default")
+            return int(args.func(args) or 0)
     except KeyboardInterrupt:
         return 130
     except Exception as exc:  # noqa: BLE001 - a CLI reports, it does not trace back
         from mmbuild.mesh import MmbuildError
 
-        if isinstance(exc, (MmbuildError, FileNotFoundError)) and not args.verbose:
+        if args.verbose >= 2:
+            raise
+        if isinstance(exc, (MmbuildError, OSError)):
             print(f"mmbuild: error: {exc}", file=sys.stderr)
             return 2
-        raise
+        if isinstance(exc, MemoryError):
+            print("mmbuild: error: out of memory (a smaller --size, or fewer/smaller scans)", file=sys.stderr)
+            return 2
+        print(f"mmbuild: internal error (a bug; please report it with the output of -vv): "
+              f"{type(exc).__name__}: {exc}", file=sys.stderr)
+        return 70
+    finally:
+        logging.captureWarnings(False)
+        for lg, lv in saved:
+            lg.removeHandler(handler)
+            lg.setLevel(lv)
 
 
 if __name__ == "__main__":

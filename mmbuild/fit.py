@@ -106,7 +106,7 @@ class FitResult:
 
 
 def fit_scan(model, reference: Reference, mesh: TexturedMesh, *, ridge: float | None = None,
-             rasteriser=None) -> FitResult:
+             rasteriser=None, min_coverage: float = 0.3) -> FitResult:
     """Fit a model to a landmarked scan.
 
     Parameters
@@ -120,10 +120,19 @@ def fit_scan(model, reference: Reference, mesh: TexturedMesh, *, ridge: float | 
         Tikhonov weight of the projection; default the model's noise variance
         (the probabilistic-PCA posterior mean).
     rasteriser : UVRasteriser, optional
+    min_coverage : float
+        Smallest fraction of the template the scan must cover; below it the fit is
+        refused (a partial scan, a scan that is not a face, or one at another scale).
 
     Returns
     -------
     FitResult
+        ``rms`` in the scan's units (millimetres by convention).
+
+    Raises
+    ------
+    InputError
+        Wrong landmark count, or too little of the template covered.
     """
     t = reference.template
     if model.mean_shape.shape[0] != t.n_vertices:
@@ -141,8 +150,11 @@ def fit_scan(model, reference: Reference, mesh: TexturedMesh, *, ridge: float | 
     if images.texture is not None:
         imgs["texture"] = images.texture[:, :, :3]
     vals, present, _ = resample(m, t, imgs, mask=images.mask)
-    if present.sum() < 3 * max(1, model.n_shape_components):
-        raise InputError(mesh.source, f"only {int(present.sum())} template vertices are covered by the scan")
+    if present.mean() < min_coverage or present.sum() < 3 * max(1, model.n_shape_components):
+        raise InputError(mesh.source, f"covers only {100 * present.mean():.1f}% of the model's template "
+                                      f"({int(present.sum())} of {present.size} vertices; at least "
+                                      f"{100 * min_coverage:.0f}% needed): not a face at the model's scale, "
+                                      "or its landmarks are wrong")
     colors = vals.get("texture") if model.has_color else None
     rdg = model.shape_noise_variance if ridge is None else ridge
     proj = model.project(np.nan_to_num(vals["shape"]), mask=present, align=True,
@@ -153,6 +165,6 @@ def fit_scan(model, reference: Reference, mesh: TexturedMesh, *, ridge: float | 
     registered = images.placement.invert(vals["shape"])
     d = np.linalg.norm(scan_frame[present] - registered[present], axis=1)
     rms = float(np.sqrt(np.mean(d ** 2)))
-    log.info("%s: fitted %d shape components, rms %.3f", mesh.name, model.n_shape_components, rms)
+    log.info("%s: fitted %d shape components, rms %.3f mm", mesh.name, model.n_shape_components, rms)
     return FitResult(alpha=proj.alpha, beta=proj.beta, vertices=scan_frame, colors=inst_col,
                      registered=registered, present=present, rms=rms)

@@ -34,12 +34,15 @@ it into place, so a failed write never leaves a partial file behind.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import logging
 import os
 import re
 import secrets
 import struct
+import sys
+import tempfile
 import warnings
 from dataclasses import dataclass, replace
 from pathlib import Path
@@ -66,6 +69,9 @@ __all__ = [
 log = logging.getLogger(__name__)
 
 MESH_SUFFIXES = (".obj", ".ply", ".glb", ".gltf", ".off")
+
+#: millimetres per unit
+_UNITS_MM = {"mm": 1.0, "cm": 10.0, "m": 1000.0, "in": 25.4}
 """File suffixes :func:`load_mesh` understands (case-insensitive)."""
 
 LANDMARK_SIDECAR_SUFFIXES = (".ljson", ".pts", ".lm.txt", ".txt", ".csv", ".npy")
@@ -80,11 +86,40 @@ _IMAGE_WRITE_SUFFIXES = (".exr", ".png", ".jpg", ".jpeg")
 
 def _existing_file(path) -> Path:
     p = Path(path)
-    if not p.exists():
-        raise InputError(p, "file does not exist")
-    if not p.is_file():
-        raise InputError(p, "is not a regular file (a folder?)")
+    try:
+        st = p.stat()
+    except FileNotFoundError:
+        if p.is_symlink():
+            raise InputError(p, "is a broken symbolic link (its target does not exist)") from None
+        raise InputError(p, "file does not exist") from None
+    except OSError as exc:  # ELOOP, EACCES, ENAMETOOLONG...
+        raise InputError(p, f"cannot be opened ({exc.strerror or exc})") from None
+    import stat
+
+    if stat.S_ISDIR(st.st_mode):
+        raise InputError(p, "is a folder, not a file")
+    if not stat.S_ISREG(st.st_mode):
+        kind = ("a character device" if stat.S_ISCHR(st.st_mode) else "a block device" if stat.S_ISBLK(st.st_mode)
+                else "a named pipe" if stat.S_ISFIFO(st.st_mode) else "a socket" if stat.S_ISSOCK(st.st_mode)
+                else "not a regular file")
+        raise InputError(p, f"is {kind}, not a regular file")
+    if not os.access(p, os.R_OK):
+        raise InputError(p, "cannot be read (permission denied)")
     return p
+
+
+def _inside(path: Path, target: Path, what: str, allow: bool) -> Path:
+    """Refuse a file a scan refers to (texture, material library) outside the scan's folder tree."""
+    if allow:
+        return target
+    try:
+        ok = target.resolve().is_relative_to(path.parent.resolve())
+    except (OSError, RuntimeError):  # a symlink loop
+        raise InputError(path, f"{what} '{target}' cannot be resolved (a symbolic-link loop?)") from None
+    if not ok:
+        raise InputError(path, f"{what} '{target}' lies outside the scan's folder {path.parent}; refused "
+                               "(allow_outside=True / --allow-outside-paths follows it)")
+    return target
 
 
 def _atomic_write(path, write) -> Path:
@@ -246,6 +281,36 @@ def load_image(path, *, channels=None) -> np.ndarray:
         lacks a requested channel.
     """
     path = _existing_file(path)
+    with _stderr_to_log(path):
+        return _load_image(path, channels)
+
+
+@contextlib.contextmanager
+def _stderr_to_log(path):
+    """Route what C libraries (libpng, libjpeg) write to the process's stderr during a read
+    into the debug log: the reader's own error message says what went wrong."""
+    fd = 2  # what C libraries write to, whatever Python's sys.stderr is
+    try:
+        saved = os.dup(fd)
+    except OSError:  # no stderr at all
+        yield
+        return
+    with tempfile.TemporaryFile() as tmp:
+        try:
+            if sys.stderr is not None:
+                sys.stderr.flush()
+            os.dup2(tmp.fileno(), fd)
+            yield
+        finally:
+            os.dup2(saved, fd)
+            os.close(saved)
+            tmp.seek(0)
+            text = tmp.read().decode("utf-8", "replace").strip()
+            if text:
+                log.debug("%s: library messages while reading: %s", path, text)
+
+
+def _load_image(path: Path, channels) -> np.ndarray:
     config = oiio.ImageSpec()
     config.attribute("oiio:UnassociatedAlpha", 1)  # keep alpha as stored: no premultiplication
     inp = oiio.ImageInput.open(str(path), config)
@@ -414,8 +479,9 @@ def _merged(path, vertices, faces, uv, colors) -> _Raw:
                 file_vertices=vertices)
 
 
-def load_mesh(path, *, texture=None, landmarks=None, flip_v: bool = False,
-              merge_duplicates: bool = False) -> TexturedMesh:
+def load_mesh(path, *, texture=None, landmarks=None, flip_v: bool | None = None,
+              merge_duplicates: bool = False, fallback_texture=None, allow_outside: bool = False,
+              units: str | None = None) -> TexturedMesh:
     """Load a scan as a validated :class:`TexturedMesh`.
 
     Parameters
@@ -432,13 +498,22 @@ def load_mesh(path, *, texture=None, landmarks=None, flip_v: bool = False,
         if any. ``False``: none. A path: load it with :func:`load_landmarks`
         (vertex-index files resolve against the file's own vertex order). An
         array: used as is.
-    flip_v : bool
+    flip_v : bool or None
         Mirror the texture coordinates vertically (``v -> 1 - v``) after reading.
-        Every reader already converts to the bottom-left origin its format
-        specifies (glTF's is top-left); use this for a file that breaks its own
-        format's convention. ``LeePerrySmith.glb`` (the three.js example head)
-        is such a file: its UVs are OpenGL-style, so load it with
-        ``texture="Map-COL.jpg", flip_v=True``.
+        Every reader converts to the bottom-left origin its format specifies
+        (glTF's is top-left) for the texture the file itself holds. ``None``
+        (default): ``True`` for a glTF mesh textured by a separate image
+        (``texture=`` or ``fallback_texture=``), whose UVs are then read the way
+        three.js applies a separately loaded texture (OpenGL-style, as in
+        ``LeePerrySmith.glb`` + ``Map-COL.jpg``), else ``False``.
+    fallback_texture : path-like, optional
+        A texture used only when the file refers to none of its own (a sidecar
+        image next to the mesh).
+    allow_outside : bool
+        Follow material-library and texture paths that leave the mesh file's
+        folder (``../../etc/passwd``); by default such a path is refused.
+    units : {"mm", "cm", "m", "in"}, optional
+        The file's units: vertices and landmarks are scaled to millimetres.
     merge_duplicates : bool
         Also merge exactly duplicated positions in OBJ / OFF / PLY files whose
         ``faces_uv`` already handles seams but whose writer split them anyway
@@ -464,7 +539,21 @@ def load_mesh(path, *, texture=None, landmarks=None, flip_v: bool = False,
     if reader is None:
         raise InputError(path, f"unknown mesh format '{path.suffix}' "
                                f"(supported: {', '.join(MESH_SUFFIXES)})")
-    raw = reader(path, want_texture=texture is None)
+    scale = 1.0
+    if units is not None:
+        if units not in _UNITS_MM:
+            raise InputError("units", f"must be one of {', '.join(_UNITS_MM)}, got {units!r}")
+        scale = _UNITS_MM[units]
+    raw = reader(path, want_texture=texture is None, allow_outside=allow_outside)
+    external = texture is not None
+    if texture is None and raw.texture is None and fallback_texture is not None:
+        texture, external = fallback_texture, True
+        log.info("%s: texture from %s", path, Path(fallback_texture).name)
+    if flip_v is None:
+        flip_v = external and suffix in (".glb", ".gltf")
+        if flip_v:
+            log.info("%s: separate texture on a glTF mesh: v read OpenGL-style (three.js convention; "
+                     "flip_v=False to keep glTF's)", path)
     if merge_duplicates and raw.file_vertices is None and np.ndim(raw.faces) == 2:
         merged, new_index, first = _dedupe_rows(raw.vertices)
         if merged.shape[0] < raw.vertices.shape[0]:
@@ -477,13 +566,14 @@ def load_mesh(path, *, texture=None, landmarks=None, flip_v: bool = False,
     uv = raw.uv
     if flip_v and uv is not None:
         uv = np.column_stack([uv[:, 0], 1.0 - uv[:, 1]])
-    if tex is not None and raw.uv is None:
-        log.warning("%s: a texture is given but the mesh has no texture coordinates", path)
-    mesh = TexturedMesh(vertices=raw.vertices, faces=raw.faces, uv=uv, faces_uv=raw.faces_uv,
+    mesh = TexturedMesh(vertices=raw.vertices * scale if scale != 1.0 else raw.vertices, faces=raw.faces, uv=uv,
+                        faces_uv=raw.faces_uv,
                         texture=tex, vertex_colors=raw.vertex_colors, name=path.stem,
                         source=str(path))
     n_faces = int(np.shape(raw.faces)[0]) if np.ndim(raw.faces) == 2 else 0
     mesh = check_mesh(mesh)
+    if tex is not None and raw.uv is None:
+        log.warning("%s: a texture is given but the mesh has no texture coordinates", path)
     if mesh.n_faces < n_faces:
         log.warning("%s: dropped %d degenerate faces (zero area or repeated vertices) of %d",
                     path, n_faces - mesh.n_faces, n_faces)
@@ -506,7 +596,7 @@ def load_mesh(path, *, texture=None, landmarks=None, flip_v: bool = False,
     else:
         lm = np.asarray(landmarks, dtype=np.float64)
     if lm is not None:
-        mesh = check_mesh(mesh.replace(landmarks=lm))
+        mesh = check_mesh(mesh.replace(landmarks=lm * scale if scale != 1.0 else lm))
     return mesh
 
 
@@ -575,7 +665,7 @@ def _parse_ints(block: bytes) -> np.ndarray | None:
             if hasattr(np, "fromstring"):  # C parser, ~10x faster than int() per token
                 return np.fromstring(block, dtype=np.int64, sep=" ")
             return np.array(list(map(int, block.split())), dtype=np.int64)
-        except (ValueError, DeprecationWarning):
+        except (ValueError, OverflowError, DeprecationWarning):
             return None
 
 
@@ -648,7 +738,7 @@ def _obj_corners(lines: list[bytes], data: bytes, path):
                     ti[k] = int(parts[1])
                 if len(parts) > 2 and parts[2]:
                     int(parts[2])
-            except ValueError:
+            except (ValueError, OverflowError):
                 raise InputError(path, f"line {_obj_line_no(data, 'f', s)}: cannot parse face "
                                        f"corner '{c.decode(errors='replace')}' in "
                                        f"'f {s.decode(errors='replace').strip()}'") from None
@@ -710,7 +800,7 @@ def _map_filename(rest: str) -> str:
     return " ".join(toks[i:]).replace("\\", "/")
 
 
-def _obj_texture(path: Path, data: bytes) -> np.ndarray | None:
+def _obj_texture(path: Path, data: bytes, allow_outside: bool = False) -> np.ndarray | None:
     """The single texture image the OBJ's used materials refer to (None if none)."""
     libs = [_decode_name(b) for b in _obj_lines(data, "mtllib")]
     if not libs:
@@ -722,6 +812,7 @@ def _obj_texture(path: Path, data: bytes) -> np.ndarray | None:
         names = [lib] if whole.is_file() or " " not in lib else lib.split()
         for name in names:
             mtl = path.parent / name.replace("\\", "/")
+            _inside(path, mtl, "material library", allow_outside)
             if not mtl.is_file():
                 raise InputError(path, f"material library '{name}' (mtllib) not found at {mtl}; "
                                        "pass texture= to load the mesh without it")
@@ -737,14 +828,16 @@ def _obj_texture(path: Path, data: bytes) -> np.ndarray | None:
                                f"({', '.join(names)}); mmbuild needs one texture atlas per scan: "
                                "pass texture= to pick one")
     name, mtl = textures.pop()
-    image = mtl.parent / name
+    image = _inside(path, mtl.parent / name, "texture", allow_outside)
+    if image.is_dir():
+        raise InputError(path, f"texture '{name}' referenced by map_Kd in {mtl.name} is a folder, not an image")
     if not image.is_file():
         raise InputError(path, f"texture '{name}' referenced by map_Kd in {mtl.name} is missing "
                                f"(looked for {image})")
     return load_image(image)
 
 
-def _read_obj(path: Path, *, want_texture: bool) -> _Raw:
+def _read_obj(path: Path, *, want_texture: bool, allow_outside: bool = False) -> _Raw:
     data = path.read_bytes()
     if b"\x00" in data:
         raise InputError(path, "contains binary data; it is not a text OBJ file (corrupt?)")
@@ -797,7 +890,7 @@ def _read_obj(path: Path, *, want_texture: bool) -> _Raw:
                 raise InputError(path, f"a face refers to texture coordinate {bad + 1} but the "
                                        f"file has {uv_all.shape[0]} 'vt' lines")
             uv, faces_uv = np.ascontiguousarray(uv_all), ti[tri]
-    texture = _obj_texture(path, data) if want_texture else None
+    texture = _obj_texture(path, data, allow_outside) if want_texture else None
     return _Raw(vertices=vertices, faces=faces, uv=uv, faces_uv=faces_uv, texture=texture,
                 vertex_colors=colors)
 
@@ -848,18 +941,26 @@ def _ply_header(data: bytes, path):
             if mt:
                 texture_file = mt.group(1)
         elif t[0] == "element":
-            if len(t) != 3 or not t[2].isdigit():
+            if len(t) != 3 or not (t[2].isascii() and t[2].isdigit()):
                 raise InputError(path, f"bad PLY element line '{line.strip()}'")
+            if int(t[2]) > len(data):  # every element takes at least one byte
+                raise InputError(path, f"PLY header declares {int(t[2])} {t[1]} elements but the file has "
+                                       f"only {len(data)} bytes (truncated or corrupt)")
             elements.append(_PlyElement(t[1], int(t[2]), []))
         elif t[0] == "property":
             if not elements:
                 raise InputError(path, "PLY property declared before any element")
             if len(t) == 5 and t[1] == "list" and t[2] in _PLY_TYPES and t[3] in _PLY_TYPES:
+                if _PLY_TYPES[t[2]][0] not in "iu":
+                    raise InputError(path, f"PLY list count type must be an integer type: '{line.strip()}'")
                 elements[-1].props.append(_PlyProp(t[4], _PLY_TYPES[t[3]], _PLY_TYPES[t[2]]))
             elif len(t) == 3 and t[1] in _PLY_TYPES:
                 elements[-1].props.append(_PlyProp(t[2], _PLY_TYPES[t[1]], None))
             else:
                 raise InputError(path, f"bad PLY property line '{line.strip()}'")
+            if [q.name for q in elements[-1].props].count(elements[-1].props[-1].name) > 1:
+                raise InputError(path, f"PLY element '{elements[-1].name}' declares property "
+                                       f"'{elements[-1].props[-1].name}' twice")
     if fmt is None:
         raise InputError(path, "PLY header has no 'format' line")
     return fmt, elements, texture_file, m.end()
@@ -990,7 +1091,7 @@ def _color_scale(dtype) -> float:
     return float(np.iinfo(dtype).max) if np.issubdtype(dtype, np.integer) else 1.0
 
 
-def _read_ply(path: Path, *, want_texture: bool) -> _Raw:
+def _read_ply(path: Path, *, want_texture: bool, allow_outside: bool = False) -> _Raw:
     data = path.read_bytes()
     fmt, elements, texture_file, body = _ply_header(data, path)
     values = {}
@@ -1052,7 +1153,7 @@ def _read_ply(path: Path, *, want_texture: bool) -> _Raw:
                             path)
     texture = None
     if want_texture and texture_file:
-        image = path.parent / texture_file.replace("\\", "/")
+        image = _inside(path, path.parent / texture_file.replace("\\", "/"), "texture", allow_outside)
         if not image.is_file():
             raise InputError(path, f"texture '{texture_file}' named by the TextureFile comment is "
                                    f"missing (looked for {image})")
@@ -1070,7 +1171,7 @@ def _read_ply(path: Path, *, want_texture: bool) -> _Raw:
 # OFF
 # --------------------------------------------------------------------------------------
 
-def _read_off(path: Path, *, want_texture: bool) -> _Raw:
+def _read_off(path: Path, *, want_texture: bool, allow_outside: bool = False) -> _Raw:
     text = _decode_text(path.read_bytes(), path, "OFF")
     lines = [s for s in (ln.split("#", 1)[0].strip() for ln in text.splitlines()) if s]
     if not lines or not re.fullmatch(r"(ST)?C?N?4?n?OFF(\s.*)?", lines[0]):
@@ -1129,7 +1230,7 @@ def _material_image(material):
     return np.asarray(img.convert(mode), dtype=np.float32) / 255.0
 
 
-def _check_gltf_images(path: Path) -> None:
+def _check_gltf_images(path: Path, allow_outside: bool = False) -> None:
     """Raise if a glTF refers to an external image file that is not there.
 
     (trimesh would only log a warning and return the mesh untextured.)
@@ -1150,17 +1251,17 @@ def _check_gltf_images(path: Path) -> None:
         if uri and not uri.startswith("data:"):
             from urllib.parse import unquote
 
-            target = path.parent / unquote(uri)
+            target = _inside(path, path.parent / unquote(uri), "texture image", allow_outside)
             if not target.is_file():
                 raise InputError(path, f"texture image '{uri}' it refers to is missing (looked "
                                        f"for {target}); pass texture= to load without it")
 
 
-def _read_gltf(path: Path, *, want_texture: bool) -> _Raw:
+def _read_gltf(path: Path, *, want_texture: bool, allow_outside: bool = False) -> _Raw:
     import trimesh  # imported here: it is slow to import and only glTF needs it
 
     if want_texture:
-        _check_gltf_images(path)
+        _check_gltf_images(path, allow_outside)
 
     try:
         scene = trimesh.load_scene(str(path), process=False)
@@ -1498,6 +1599,8 @@ def _read_landmark_file(path, expected):
             doc = json.loads(text)
         except json.JSONDecodeError as exc:
             raise InputError(path, f"is not valid JSON ({exc})") from None
+        except RecursionError:
+            raise InputError(path, "is JSON nested too deeply to be a landmark file") from None
         if not isinstance(doc, dict):
             raise InputError(path, "is not a menpo LJSON landmark file (not a JSON object)")
         rows, labels = _ljson_points(doc, path, expected)
@@ -1516,10 +1619,19 @@ def _read_landmark_file(path, expected):
             return "indices", np.array(rows, dtype=np.int64).reshape(-1)
     if not rows:
         raise InputError(path, "holds no landmarks")
-    lengths = {len(r) for r in rows}
+    try:
+        lengths = {len(r) for r in rows}
+    except TypeError:
+        raise InputError(path, "landmark points must be lists of coordinates") from None
     if len(lengths) != 1:
         raise InputError(path, f"landmarks have differing dimensions {sorted(lengths)}")
-    return "points", np.array(rows, dtype=np.float64)
+    try:
+        return "points", np.array(rows, dtype=np.float64)
+    except (TypeError, ValueError, OverflowError):
+        bad = next((i for i, r in enumerate(rows)
+                    if not all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in r)), 0)
+        raise InputError(path, f"landmark {bad} has a coordinate that is not a number "
+                               f"({rows[bad]!r:.60})") from None
 
 
 def _check_count(path, n, expected):

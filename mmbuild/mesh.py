@@ -42,8 +42,9 @@ class InputError(MmbuildError, ValueError):
 
     def __init__(self, source, problem: str):
         self.source = str(source)
-        self.problem = problem
-        super().__init__(f"{self.source}: {problem}")
+        # one line: a library's multi-line message is joined
+        self.problem = "; ".join(ln.strip() for ln in str(problem).splitlines() if ln.strip())
+        super().__init__(f"{self.source}: {self.problem}")
 
 
 @dataclass(frozen=True, eq=False)

@@ -33,21 +33,26 @@ from pathlib import Path
 
 import numpy as np
 
-from mmbuild.io import save_npy, save_npz, save_text
+from mmbuild.io import MESH_SUFFIXES, save_npy, save_npz, save_text
 from mmbuild.align import flow_feature, groupwise_flow, landmark_pixels, map_points, reference_landmarks, tps_map
+from mmbuild.checks import check_scan
 from mmbuild.mesh import InputError, MmbuildError, TexturedMesh
 from mmbuild.placement import place
+from mmbuild.scans import ScanSource, discover_scans, has_landmarks, load_source, source_label
 from mmbuild.resample import Template, grid_template, resample
 from mmbuild.tps import warp_mask
 from mmbuild.unwrap import UVLayout, auto_layout
 from mmbuild.uvmap import load_uv_images, save_uv_images, unwrap_scan
 
-__all__ = ["MESH_SUFFIXES", "BuildConfig", "BuildResult", "discover_scans", "reference_layout", "build"]
+__all__ = ["MESH_SUFFIXES", "SCAN_FAULTS", "BuildConfig", "BuildResult", "ScanSource", "discover_scans",
+           "reference_layout", "build"]
 
 log = logging.getLogger(__name__)
 
-MESH_SUFFIXES = (".obj", ".ply", ".glb", ".gltf", ".off")
 _CACHE_VERSION = "1"
+
+#: what a bad scan raises (a programming error is none of these and still fails loudly)
+SCAN_FAULTS = (MmbuildError, ValueError, OSError, np.linalg.LinAlgError)
 
 
 @dataclass(frozen=True)
@@ -125,8 +130,15 @@ class BuildConfig:
         Functional map size.
     correspond_orthonormal : bool
         Orthonormal groupwise maps.
-    correspond_refine : bool or None
-        ZoomOut refinement of the maps (default: on).
+    correspond_refine : bool
+        ZoomOut refinement of the maps.
+    units : {"mm", "auto"}
+        ``"mm"``: every scan must be in millimetres (a scan whose landmarks are ~1000×
+        too small is recorded in ``failed.json`` as "looks like metres"); ``"auto"``:
+        such a scan is rescaled to millimetres with a warning. A ``units`` column in
+        ``scans.csv`` states a scan's units outright.
+    allow_outside_paths : bool
+        Follow texture / material paths in scan files that leave the scan's folder.
     """
 
     projection: str = "cylindrical"
@@ -156,24 +168,17 @@ class BuildConfig:
     correspond: str = "pairwise"
     correspond_k: int = 30
     correspond_orthonormal: bool = False
-    correspond_refine: bool | None = None
+    correspond_refine: bool = True
+    units: str = "mm"
+    allow_outside_paths: bool = False
 
     def __post_init__(self):
-        if self.projection not in ("cylindrical", "spherical"):
-            raise InputError("projection", f"must be 'cylindrical' or 'spherical', got {self.projection!r}")
-        if not (32 <= int(self.size) <= 8192):
-            raise InputError("size", f"must be between 32 and 8192 pixels, got {self.size}")
-        if not 0 < self.template_coverage <= 1:
-            raise InputError("template_coverage", f"must be in (0, 1], got {self.template_coverage}")
-        if not 0 < self.flow_scale <= 1:
-            raise InputError("flow_scale", f"must be in (0, 1], got {self.flow_scale}")
-        if self.correspond not in ("pairwise", "groupwise", "off"):
-            raise InputError("correspond", f"must be 'pairwise', 'groupwise' or 'off', got {self.correspond!r}")
-        if self.flow_target not in ("all", "landmarked"):
-            raise InputError("flow_target", f"must be 'all' or 'landmarked', got {self.flow_target!r}")
-        if self.gpa not in ("similarity", "rigid", "none"):
-            raise InputError("gpa", f"must be 'similarity', 'rigid' or 'none', got {self.gpa!r}")
-        object.__setattr__(self, "flow_channels", tuple(self.flow_channels))
+        if self.correspond_refine is None:  # older configurations: None meant on
+            object.__setattr__(self, "correspond_refine", True)
+        if isinstance(self.flow_channels, (list, tuple)):
+            object.__setattr__(self, "flow_channels", tuple(self.flow_channels))
+        for f in dataclasses.fields(self):
+            _check_option(f.name, getattr(self, f.name))
 
     @classmethod
     def from_dict(cls, d: dict, *, source="configuration") -> "BuildConfig":
@@ -197,6 +202,79 @@ class BuildConfig:
                 "flow_preset", "flow_channels", "flow_max", "flow_smooth", "flow_anchor", "flow_target",
                 "flow_target_rounds", "align_passes", "feature_matches")
         return {k: self.to_dict()[k] for k in keys}
+
+
+# kind and allowed values of every BuildConfig field: ("choice", values), ("int"/"float", lo, hi),
+# ("bool",), ("str?",) (a string or None), ("int?", lo, hi), ("channels", values)
+_RULES = {
+    "projection": ("choice", ("cylindrical", "spherical")),
+    "size": ("int", 32, 8192),
+    "tps_regularisation": ("float", 0.0, 1e6),
+    "tps_stride": ("int", 1, 64),
+    "flow": ("bool",),
+    "flow_rounds": ("int", 0, 20),
+    "flow_scale": ("float", 1e-3, 1.0),
+    "flow_method": ("choice", ("dis", "farneback", "deepflow")),
+    "flow_preset": ("choice", ("ultrafast", "fast", "medium", "fine")),
+    "flow_channels": ("channels", ("texture", "normals", "curvature")),
+    "flow_max": ("float", 0.0, 1.0),
+    "flow_smooth": ("float", 0.0, 1.0),
+    "flow_anchor": ("bool",),
+    "flow_target": ("choice", ("all", "landmarked")),
+    "flow_target_rounds": ("int", 0, 20),
+    "align_passes": ("int", 1, 10),
+    "feature_matches": ("bool",),
+    "template_spacing": ("float", 0.25, 256.0),
+    "template_coverage": ("float", 1e-6, 1.0),
+    "template": ("str?",),
+    "gpa": ("choice", ("similarity", "rigid", "none")),
+    "variance_fraction": ("float", 1e-6, 1.0),
+    "n_components": ("int?", 1, 100000),
+    "n_landmarks": ("int", 3, 10000),
+    "correspond": ("choice", ("pairwise", "groupwise", "off")),
+    "correspond_k": ("int", 4, 500),
+    "correspond_orthonormal": ("bool",),
+    "correspond_refine": ("bool",),
+    "units": ("choice", ("mm", "auto")),
+    "allow_outside_paths": ("bool",),
+}
+
+
+def _check_option(name: str, value) -> None:
+    """Refuse a BuildConfig value of the wrong type or out of range, naming the option."""
+    rule = _RULES.get(name)
+    if rule is None:
+        return
+    kind = rule[0]
+
+    def bad(what):
+        raise InputError(name, f"must be {what}, got {value!r}")
+
+    if kind == "choice":
+        if not isinstance(value, str) or value not in rule[1]:
+            bad("one of " + ", ".join(repr(v) for v in rule[1]))
+    elif kind == "bool":
+        if not isinstance(value, (bool, np.bool_)):
+            bad("true or false")
+    elif kind in ("int", "int?"):
+        if value is None and kind == "int?":
+            return
+        if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
+            bad(f"an integer from {rule[1]} to {rule[2]}" + (" (or not set)" if kind == "int?" else ""))
+        if not rule[1] <= value <= rule[2]:
+            bad(f"an integer from {rule[1]} to {rule[2]}")
+    elif kind == "float":
+        if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)) \
+                or not np.isfinite(value):
+            bad(f"a number from {rule[1]:g} to {rule[2]:g}")
+        if not rule[1] <= value <= rule[2]:
+            bad(f"a number from {rule[1]:g} to {rule[2]:g}")
+    elif kind == "str?":
+        if value is not None and not isinstance(value, str):
+            bad("a file path (a string)")
+    elif kind == "channels":
+        if not isinstance(value, tuple) or not value or not all(isinstance(v, str) and v in rule[1] for v in value):
+            bad("a non-empty list of " + ", ".join(repr(v) for v in rule[1]))
 
 
 @dataclass(frozen=True, eq=False)
@@ -240,26 +318,6 @@ class BuildResult:
     recomputed: list = field(default_factory=list)
 
 
-def discover_scans(folder) -> list:
-    """Mesh files in a folder (not recursive), sorted by name.
-
-    Parameters
-    ----------
-    folder : path-like
-
-    Returns
-    -------
-    list of Path
-    """
-    folder = Path(folder)
-    if not folder.is_dir():
-        raise InputError(folder, "is not a folder")
-    scans = sorted(p for p in folder.iterdir() if p.is_file() and p.suffix.lower() in MESH_SUFFIXES)
-    if not scans:
-        raise InputError(folder, f"holds no mesh files ({', '.join(MESH_SUFFIXES)})")
-    return scans
-
-
 def reference_layout(projection: str) -> UVLayout:
     """The UV layout shared by every scan of a build: framed on the canonical 68 landmarks
     placed as a scan would be (see :func:`mmbuild.unwrap.auto_layout`)."""
@@ -285,14 +343,21 @@ def _source_key(src) -> str:
         for a in (src.vertices, src.faces, src.uv, src.faces_uv, src.texture, src.vertex_colors, src.landmarks):
             h.update(b"-" if a is None else np.ascontiguousarray(a).tobytes())
         return h.hexdigest()[:20]
-    path = Path(src)
-    stem = path.name[: -len(path.suffix)] if path.suffix else path.name
-    for p in sorted(path.parent.iterdir()):
-        if p.is_file() and (p.name == path.name or p.name.startswith(stem + ".")):
-            h.update(p.name.encode())
+    src = src if isinstance(src, ScanSource) else ScanSource(path=Path(src))
+    path = src.path
+    stem = src.name
+    files = [p for p in sorted(path.parent.iterdir()) if p.name == path.name or p.name.startswith(stem + ".")]
+    for p in files + [p for p in src.files() if p not in files]:
+        try:
+            if not p.is_file():
+                continue
+            h.update(p.name.encode("utf-8", "surrogateescape"))
             with open(p, "rb") as fh:
                 for chunk in iter(lambda: fh.read(1 << 20), b""):
                     h.update(chunk)
+        except OSError:  # unreadable: the load will say why
+            h.update(b"?")
+    h.update(repr((src.units, str(src.texture), str(src.landmarks))).encode("utf-8", "surrogateescape"))
     return h.hexdigest()[:20]
 
 
@@ -314,8 +379,42 @@ def _toml(d: dict) -> str:
 def _scan_name(src, index: int) -> str:
     if isinstance(src, TexturedMesh):
         return src.name if src.name and src.name != "mesh" else f"scan_{index:04d}"
-    p = Path(src)
-    return p.name[: -len(p.suffix)] if p.suffix else p.name
+    return src.name if isinstance(src, ScanSource) else ScanSource(path=Path(src)).name
+
+
+def _load_checked(src, cfg: BuildConfig, *, landmarks=None) -> TexturedMesh:
+    """Load a scan source and run the scan checks (landmark count and placement, winding,
+    units) of :func:`mmbuild.checks.check_scan`."""
+    mesh = load_source(src, landmarks=landmarks, allow_outside=cfg.allow_outside_paths)
+    return check_scan(mesh, n_landmarks=cfg.n_landmarks, units=cfg.units)[0]
+
+
+def _landmarked_scan(src, cfg: BuildConfig, transferred: np.ndarray | None) -> TexturedMesh:
+    """A scan as it is unwrapped: its own landmarks or the ``(L, 3)`` transferred ones, checked."""
+    mesh = load_source(src, landmarks=False if transferred is not None else None,
+                       allow_outside=cfg.allow_outside_paths)
+    if transferred is not None:
+        mesh = mesh.replace(landmarks=transferred)
+    if mesh.landmarks is None:
+        raise InputError(mesh.source, "has no landmarks (give a landmark file beside it, see "
+                                      "mmbuild.io.find_landmarks, or keep correspond on with a landmarked scan)")
+    return check_scan(mesh, n_landmarks=cfg.n_landmarks, units=cfg.units)[0]
+
+
+def _remove_stale_temporaries(out: Path) -> None:
+    """Temporary files a killed build left behind (a finished write renames its temporary)."""
+    for p in out.rglob(".*.tmp*"):
+        try:
+            if p.is_file():
+                p.unlink()
+        except OSError:
+            pass
+
+
+def _fault(failed: list, src, stage: str, exc: BaseException, name: str) -> None:
+    """Record a scan that is skipped."""
+    log.error("skipping %s: %s", name, exc)
+    failed.append({"scan": source_label(src), "stage": stage, "error": str(exc)})
 
 
 def _progress(enabled: bool):
@@ -355,13 +454,14 @@ def build(scans, out, config: BuildConfig | None = None, *, attributes=None, pro
     """
     from mmbuild.export import save_component_meshes, save_statismo
     from mmbuild.export import save_npz as save_model_npz
-    from mmbuild.io import load_mesh, save_mesh_ply
+    from mmbuild.io import save_mesh_ply
     from mmbuild.model import build_model
     from mmbuild.rasterise import UVRasteriser
 
     cfg = config or BuildConfig()
     out = Path(out)
     (out / "cache").mkdir(parents=True, exist_ok=True)
+    _remove_stale_temporaries(out)
     bar = _progress(progress)
     timings = {}
     failed = []
@@ -377,13 +477,15 @@ def build(scans, out, config: BuildConfig | None = None, *, attributes=None, pro
     size = (cfg.size, cfg.size)
 
     # ---- stage 0: functional-map landmarks for scans without any ------------------------
+    log.info("stage correspond")
     t0 = time.perf_counter()
     transferred, skip = _correspond_stage(scans, names, out, cfg, bar, failed)
     timings["correspond"] = time.perf_counter() - t0
 
     # ---- stage 1: unwrap (cached per scan) --------------------------------------------
+    log.info("stage unwrap")
     t0 = time.perf_counter()
-    ok_idx, keys, lm_px, recomputed = [], [], [], []
+    ok_idx, keys, lm_px_list, recomputed = [], [], [], []
     rast = rasteriser  # created on first use when not given (a fully cached re-run needs none)
     try:
         for i in bar(range(len(scans)), desc="unwrap"):
@@ -400,15 +502,7 @@ def build(scans, out, config: BuildConfig | None = None, *, attributes=None, pro
                 key_file = folder / "unwrap.key"
                 if not (key_file.exists() and key_file.read_text() == key and (folder / "uv.json").exists()
                         and (folder / "landmarks_px.npy").exists()):
-                    mesh = src if isinstance(src, TexturedMesh) else load_mesh(src)
-                    if mesh.landmarks is None and lm_extra is not None:
-                        mesh = mesh.replace(landmarks=lm_extra)
-                    if mesh.landmarks is None:
-                        raise InputError(mesh.source, "has no landmarks (give a sidecar landmark file, "
-                                                      "see mmbuild.io.find_landmarks)")
-                    if mesh.landmarks.shape[0] != cfg.n_landmarks:
-                        raise InputError(mesh.source, f"has {mesh.landmarks.shape[0]} landmarks, "
-                                                      f"the build needs {cfg.n_landmarks}")
+                    mesh = _landmarked_scan(src, cfg, lm_extra)
                     if rast is None:
                         rast = UVRasteriser()
                     attrs = dict(attributes[i]) if attributes else {}
@@ -429,33 +523,22 @@ def build(scans, out, config: BuildConfig | None = None, *, attributes=None, pro
                     save_text(key_file, key)
                     recomputed.append(name)
                 px = np.load(folder / "landmarks_px.npy", allow_pickle=False)
+                _check_landmark_pixels(px, source_label(src))
                 ok_idx.append(i)
                 keys.append(key)
-                lm_px.append(px)
-            except (MmbuildError, ValueError, OSError) as exc:
-                log.error("skipping %s: %s", name, exc)
-                failed.append({"scan": str(src.source if isinstance(src, TexturedMesh) else src),
-                               "stage": "unwrap", "error": str(exc)})
+                lm_px_list.append(px)
+            except SCAN_FAULTS as exc:
+                _fault(failed, src, "unwrap", exc, name)
     finally:
         if rast is not None and rasteriser is None:
             rast.release()
     timings["unwrap"] = time.perf_counter() - t0
-    if len(ok_idx) < 2:
-        _write_failed(out, failed)
-        raise MmbuildError(f"only {len(ok_idx)} scan(s) could be unwrapped; a model needs at least 2 "
-                           f"(see {out / 'failed.json'})")
-
-    good = [names[i] for i in ok_idx]
-    trusted = np.array([names[i] not in transferred for i in ok_idx])
-    lm_px = np.stack(lm_px)
-    # the reference layout comes from hand-placed landmarks when there are any
-    ref_lm = reference_landmarks(lm_px[trusted] if trusted.any() else lm_px)
-    n = len(good)
+    _need_two(ok_idx, out, failed, "unwrapped")
 
     # ---- stage 2: alignment (TPS + groupwise flow), cached for the whole group ---------
+    log.info("stage align")
+    # a scan whose alignment fails is recorded and the group is aligned again without it
     t0 = time.perf_counter()
-    group = _hash_json({"keys": keys, "cfg": cfg.align_key()})
-    map_file = lambda name: out / "cache" / name / f"map-{group}.npy"  # noqa: E731
     uv_cache = {}
 
     def uv(j):
@@ -465,52 +548,31 @@ def build(scans, out, config: BuildConfig | None = None, *, attributes=None, pro
             uv_cache[name] = load_uv_images(out / "cache" / name / "uv.json")
         return uv_cache[name]
 
-    history = []
-    if not all(map_file(nm).exists() for nm in good):
-        extra = {}
-        if cfg.feature_matches and trusted.any() and not trusted.all():
-            extra = _feature_control_points(scans, ok_idx, good, trusted, lm_px, ref_lm,
-                                            transferred, layout, size, out, cfg, bar, rasteriser)
-        work = {j: out / "cache" / good[j] / "map-work.npy" for j in range(n)}
-        lm_cur = lm_px.copy()
-        use_flow = cfg.flow and cfg.flow_rounds > 0
-        # more passes only help scans whose landmarks came from functional maps
-        passes = cfg.align_passes if use_flow and not trusted.all() else 1
-
-        def load(j):
-            im = uv(j)
-            return flow_feature(im.texture, im.normals, channels=cfg.flow_channels,
-                                curvature=im.extras.get("_mean_curvature")), im.mask
-
-        flow_kwargs = {"method": cfg.flow_method, "preset": cfg.flow_preset,
-                       "max_flow_px": cfg.flow_max * cfg.size * cfg.flow_scale,
-                       "smooth": cfg.flow_smooth * cfg.size * cfg.flow_scale}
-        target = trusted if cfg.flow_target == "landmarked" and trusted.any() else None
-        for p in range(passes):
-            for j in bar(range(n), desc="tps" if passes == 1 else f"tps {p + 1}/{passes}"):
-                m = tps_map(lm_cur[j], ref_lm, size, regularisation=cfg.tps_regularisation, stride=cfg.tps_stride,
-                            extra=extra.get(j))
-                save_npy(work[j], m)
-            if not use_flow:
-                break
-            history += groupwise_flow(n, load, lambda j: np.load(work[j], allow_pickle=False),
-                                      lambda j, m: save_npy(work[j], m), rounds=cfg.flow_rounds,
-                                      scale=cfg.flow_scale, flow_kwargs=flow_kwargs,
-                                      anchors=(ref_lm, lm_cur, trusted) if cfg.flow_anchor else None,
-                                      target_scans=target, target_rounds=cfg.flow_target_rounds, progress=bar)
-            if p + 1 < passes:
-                # functional-map landmarks re-read from the aligned maps: where the
-                # reference landmarks land in each scan after the flow
-                for j in np.flatnonzero(~trusted):
-                    lm_cur[j] = map_points(np.load(work[j], allow_pickle=False), ref_lm)
-        for j in range(n):
-            for old in (out / "cache" / good[j]).glob("map-*.npy"):
-                if old != work[j]:
-                    old.unlink()
-            os.replace(work[j], map_file(good[j]))
+    while True:
+        good = [names[i] for i in ok_idx]
+        trusted = np.array([names[i] not in transferred for i in ok_idx])
+        lm_px = np.stack(lm_px_list)
+        # the reference layout comes from hand-placed landmarks when there are any
+        ref_lm = reference_landmarks(lm_px[trusted] if trusted.any() else lm_px)
+        n = len(good)
+        group = _hash_json({"keys": keys, "cfg": cfg.align_key()})
+        map_file = lambda name, group=group: out / "cache" / name / f"map-{group}.npy"  # noqa: E731
+        history = []
+        try:
+            if not all(map_file(nm).exists() for nm in good):
+                history = _align(good, trusted, lm_px, ref_lm, map_file, uv, scans, ok_idx, transferred, layout,
+                                 out, cfg, bar, rasteriser)
+            break
+        except _ScanFault as fault:
+            j = fault.index
+            uv_cache.clear()
+            _fault(failed, scans[ok_idx[j]], "align", fault.error, good[j])
+            del ok_idx[j], keys[j], lm_px_list[j]
+            _need_two(ok_idx, out, failed, "aligned")
     timings["align"] = time.perf_counter() - t0
 
     # ---- stage 3: template over the reference face region ------------------------------
+    log.info("stage template")
     t0 = time.perf_counter()
     coverage = np.zeros(size, np.float64)
     for j in bar(range(n), desc="template"):
@@ -524,28 +586,48 @@ def build(scans, out, config: BuildConfig | None = None, *, attributes=None, pro
     timings["template"] = time.perf_counter() - t0
 
     # ---- stage 4: resampling ------------------------------------------------------------
+    log.info("stage resample")
     t0 = time.perf_counter()
+    min_template_share = 0.05  # a scan that covers less than this of the template is refused
     nv = template.n_vertices
     shapes = np.full((n, nv, 3), np.nan)
     colors = np.full((n, nv, 3), np.nan)
     present = np.zeros((n, nv), bool)
     extra_names = sorted(attributes[ok_idx[0]].keys()) if attributes else []
     extras = {k: np.full((n, nv), np.nan) for k in extra_names}
-    placements = []
+    placements, ok = [], np.ones(n, bool)
     for j in bar(range(n), desc="resample"):
-        im = uv(j)
-        imgs = {"shape": im.shape, "texture": im.texture[:, :, :3]}
-        for k in extra_names:
-            imgs[k] = im.extras[k]
-        vals, pres, _ = resample(np.load(map_file(good[j]), allow_pickle=False), template, imgs, mask=im.mask)
+        try:
+            im = uv(j)
+            imgs = {"shape": im.shape, "texture": im.texture[:, :, :3]}
+            for k in extra_names:
+                imgs[k] = im.extras[k]
+            vals, pres, _ = resample(np.load(map_file(good[j]), allow_pickle=False), template, imgs, mask=im.mask)
+            if pres.mean() < min_template_share:
+                raise InputError(source_label(scans[ok_idx[j]]),
+                                 f"covers only {100 * pres.mean():.1f}% of the template (the other scans: "
+                                 f"{100 * cfg.template_coverage:.0f}% or more of it); wrong landmarks or units?")
+        except SCAN_FAULTS as exc:
+            _fault(failed, scans[ok_idx[j]], "resample", exc, good[j])
+            ok[j] = False
+            placements.append(None)
+            continue
         shapes[j], colors[j], present[j] = vals["shape"], vals["texture"], pres
         for k in extra_names:
             extras[k][j] = vals[k][:, 0] if vals[k].ndim == 2 else vals[k]
         placements.append(im.placement)
     uv_cache.clear()
+    if not ok.all():
+        good = [g for g, k in zip(good, ok) if k]
+        placements = [pl for pl, k in zip(placements, ok) if k]
+        shapes, colors, present = shapes[ok], colors[ok], present[ok]
+        extras = {k: v[ok] for k, v in extras.items()}
+        n = len(good)
+        _need_two(good, out, failed, "resampled")
     timings["resample"] = time.perf_counter() - t0
 
     # ---- stage 5: model + export --------------------------------------------------------
+    log.info("stage model")
     t0 = time.perf_counter()
     keep = present.any(axis=0)  # template vertices seen by no scan cannot be modelled
     if not keep.all():
@@ -591,10 +673,91 @@ def build(scans, out, config: BuildConfig | None = None, *, attributes=None, pro
                        flow_history=history, peak_memory_mb=peak, recomputed=recomputed)
 
 
-def _has_landmarks(src) -> bool:
-    from mmbuild.io import find_landmarks
+class _ScanFault(Exception):
+    """A scan of the group could not be aligned (``index`` into the group)."""
 
-    return src.landmarks is not None if isinstance(src, TexturedMesh) else find_landmarks(src) is not None
+    def __init__(self, index: int, error: BaseException):
+        super().__init__(str(error))
+        self.index = index
+        self.error = error
+
+
+def _need_two(ok_idx, out: Path, failed: list, what: str) -> None:
+    if len(ok_idx) < 2:
+        _write_failed(out, failed)
+        raise MmbuildError(f"only {len(ok_idx)} scan(s) could be {what}; a model needs at least 2 "
+                           f"(see {out / 'failed.json'} for why the others were skipped)")
+
+
+def _check_landmark_pixels(px: np.ndarray, label: str, *, min_px: float = 1e-3) -> None:
+    """Refuse landmarks that land on one UV pixel (the thin-plate spline needs distinct points)."""
+    from scipy.spatial import cKDTree
+
+    pairs = cKDTree(px).query_pairs(min_px, output_type="ndarray")
+    if len(pairs):
+        a, b = (int(x) for x in pairs[0])
+        raise InputError(label, f"landmarks {a} and {b} coincide in the UV image (at pixel "
+                                f"{px[a, 0]:.1f}, {px[a, 1]:.1f}); {len(pairs)} coincident pair(s) in all")
+
+
+def _align(good, trusted, lm_px, ref_lm, map_file, uv, scans, ok_idx, transferred, layout, out: Path,
+           cfg: BuildConfig, bar, rasteriser) -> list:
+    """TPS + groupwise flow of the whole group into ``map_file(name)``; returns the flow history.
+
+    Raises
+    ------
+    _ScanFault
+        A scan's landmark TPS failed.
+    """
+    n = len(good)
+    size = (cfg.size, cfg.size)
+    extra = {}
+    if cfg.feature_matches and trusted.any() and not trusted.all():
+        extra = _feature_control_points(scans, ok_idx, good, trusted, lm_px, ref_lm,
+                                        transferred, layout, size, out, cfg, bar, rasteriser)
+    work = {j: out / "cache" / good[j] / "map-work.npy" for j in range(n)}
+    lm_cur = lm_px.copy()
+    use_flow = cfg.flow and cfg.flow_rounds > 0
+    # more passes only help scans whose landmarks came from functional maps
+    passes = cfg.align_passes if use_flow and not trusted.all() else 1
+
+    def load(j):
+        im = uv(j)
+        return flow_feature(im.texture, im.normals, channels=cfg.flow_channels,
+                            curvature=im.extras.get("_mean_curvature")), im.mask
+
+    flow_kwargs = {"method": cfg.flow_method, "preset": cfg.flow_preset,
+                   "max_flow_px": cfg.flow_max * cfg.size * cfg.flow_scale,
+                   "smooth": cfg.flow_smooth * cfg.size * cfg.flow_scale}
+    target = trusted if cfg.flow_target == "landmarked" and trusted.any() else None
+    history = []
+    for p in range(passes):
+        for j in bar(range(n), desc="tps" if passes == 1 else f"tps {p + 1}/{passes}"):
+            try:
+                m = tps_map(lm_cur[j], ref_lm, size, regularisation=cfg.tps_regularisation, stride=cfg.tps_stride,
+                            extra=extra.get(j))
+            except (MmbuildError, ValueError, np.linalg.LinAlgError) as exc:
+                raise _ScanFault(j, InputError(source_label(scans[ok_idx[j]]),
+                                               f"its landmark thin-plate spline failed ({exc})")) from None
+            save_npy(work[j], m)
+        if not use_flow:
+            break
+        history += groupwise_flow(n, load, lambda j: np.load(work[j], allow_pickle=False),
+                                  lambda j, m: save_npy(work[j], m), rounds=cfg.flow_rounds,
+                                  scale=cfg.flow_scale, flow_kwargs=flow_kwargs,
+                                  anchors=(ref_lm, lm_cur, trusted) if cfg.flow_anchor else None,
+                                  target_scans=target, target_rounds=cfg.flow_target_rounds, progress=bar)
+        if p + 1 < passes:
+            # functional-map landmarks re-read from the aligned maps: where the
+            # reference landmarks land in each scan after the flow
+            for j in np.flatnonzero(~trusted):
+                lm_cur[j] = map_points(np.load(work[j], allow_pickle=False), ref_lm)
+    for j in range(n):
+        for old in (out / "cache" / good[j]).glob("map-*.npy"):
+            if old != work[j]:
+                old.unlink()
+        os.replace(work[j], map_file(good[j]))
+    return history
 
 
 def _correspond_stage(scans, names, out: Path, cfg: BuildConfig, bar, failed: list) -> dict:
@@ -606,19 +769,32 @@ def _correspond_stage(scans, names, out: Path, cfg: BuildConfig, bar, failed: li
     failed : set of int
         Scans that failed here (already recorded in ``failed``).
     """
-    from mmbuild.io import load_mesh
-
-    need = [i for i, s in enumerate(scans) if not _has_landmarks(s)]
+    bad = set()
+    marked = {}
+    for i, src in enumerate(scans):
+        try:
+            marked[i] = has_landmarks(src)
+        except SCAN_FAULTS as exc:
+            _fault(failed, src, "correspond", exc, names[i])
+            bad.add(i)
+    need = [i for i in marked if not marked[i]]
     if not need or cfg.correspond == "off":
-        return {}, set()
-    refs = [i for i, s in enumerate(scans) if _has_landmarks(s)]
-    if not refs:
-        log.error("no scan has landmarks: functional maps need one landmarked reference")
-        return {}, set()
+        return {}, bad
     from mmbuild.correspond import SPECTRAL_EVERY, spectrum, transfer_landmarks
 
-    r = refs[0]
-    ref_mesh = scans[r] if isinstance(scans[r], TexturedMesh) else load_mesh(scans[r])
+    # the reference: the first landmarked scan that loads and passes the checks
+    ref_mesh, r = None, None
+    for i in (i for i in marked if marked[i]):
+        try:
+            ref_mesh, r = _load_checked(scans[i], cfg), i
+            break
+        except SCAN_FAULTS as exc:
+            _fault(failed, scans[i], "correspond", exc, names[i])
+            bad.add(i)
+    if ref_mesh is None:
+        log.error("no usable landmarked scan: functional maps need one landmarked reference; "
+                  "the %d scan(s) without landmarks are skipped", len(need))
+        return {}, bad
     ckey = {"ref": _source_key(scans[r]), "mode": cfg.correspond, "k": cfg.correspond_k,
             "ortho": cfg.correspond_orthonormal, "refine": cfg.correspond_refine, "v": _CACHE_VERSION,
             "landmarks": "barycentric", "spectral_every": list(SPECTRAL_EVERY)}
@@ -632,7 +808,7 @@ def _correspond_stage(scans, names, out: Path, cfg: BuildConfig, bar, failed: li
         else:
             todo.append((i, f, kf, key))
     if not todo:
-        return result, set()
+        return result, bad
     if cfg.correspond == "groupwise":
         # the whole collection at once (a cached scan is recomputed with the others)
         todo = [(i, out / "cache" / "correspond" / f"{names[i]}.landmarks.npy", None, None) for i in need]
@@ -640,18 +816,16 @@ def _correspond_stage(scans, names, out: Path, cfg: BuildConfig, bar, failed: li
                 for i, f, _, _ in todo]
     cache_dir = out / "cache" / "eigenbasis"
     ref_spec = spectrum(ref_mesh, cache_dir=cache_dir)
-    meshes, specs, ok, bad = [], [], [], set()
+    meshes, specs, ok = [], [], []
     for i, f, kf, key in bar(todo, desc="correspond: spectra"):
         try:
-            m = scans[i] if isinstance(scans[i], TexturedMesh) else load_mesh(scans[i], landmarks=False)
+            m = _load_checked(scans[i], cfg, landmarks=False)
             specs.append(spectrum(m, cache_dir=cache_dir))
             meshes.append(m)
             ok.append((i, f, kf, key))
-        except (MmbuildError, ValueError, OSError) as exc:
-            log.error("skipping %s: %s", names[i], exc)
+        except SCAN_FAULTS as exc:
+            _fault(failed, scans[i], "correspond", exc, names[i])
             bad.add(i)
-            failed.append({"scan": str(scans[i].source if isinstance(scans[i], TexturedMesh) else scans[i]),
-                           "stage": "correspond", "error": str(exc)})
     if not ok:
         return result, bad
     if cfg.correspond == "groupwise":
@@ -659,10 +833,16 @@ def _correspond_stage(scans, names, out: Path, cfg: BuildConfig, bar, failed: li
                                        orthonormal=cfg.correspond_orthonormal, refine=cfg.correspond_refine,
                                        spectra=[ref_spec] + specs)
     else:
-        transfers = []
-        for m, sp in bar(list(zip(meshes, specs)), desc="correspond: maps"):
-            transfers += transfer_landmarks(ref_mesh, [m], k=cfg.correspond_k, refine=cfg.correspond_refine,
-                                            spectra=[ref_spec, sp])
+        transfers, done = [], []
+        for (i, *rest), m, sp in bar(list(zip(ok, meshes, specs)), desc="correspond: maps"):
+            try:
+                transfers += transfer_landmarks(ref_mesh, [m], k=cfg.correspond_k, refine=cfg.correspond_refine,
+                                                spectra=[ref_spec, sp])
+                done.append((i, *rest))
+            except SCAN_FAULTS as exc:
+                _fault(failed, scans[i], "correspond", exc, names[i])
+                bad.add(i)
+        ok = done
     for (i, f, kf, key), tr in zip(ok, transfers):
         f.parent.mkdir(parents=True, exist_ok=True)
         save_npy(f, tr.landmarks)
@@ -684,7 +864,6 @@ def _feature_control_points(scans, idx, good, trusted, lm_px, ref_lm, transferre
         Keyed by position in ``good``.
     """
     from mmbuild.align import feature_control_points
-    from mmbuild.io import load_mesh
     from mmbuild.laplacian import cached_eigenbasis
     from mmbuild.matches import reliable_matches, three_cycle_filter
     from mmbuild.rasterise import UVRasteriser
@@ -695,11 +874,7 @@ def _feature_control_points(scans, idx, good, trusted, lm_px, ref_lm, transferre
     cache_dir = out / "cache" / "eigenbasis"
 
     def scan(j):
-        src = scans[idx[j]]
-        mesh = src if isinstance(src, TexturedMesh) else load_mesh(src, landmarks=False if good[j] in transferred
-                                                                  else None)
-        if good[j] in transferred:
-            mesh = mesh.replace(landmarks=transferred[good[j]])
+        mesh = _landmarked_scan(scans[idx[j]], cfg, transferred.get(good[j]))
         images = unwrap_scan(mesh.replace(name=good[j]), projection=cfg.projection, size=size, layout=layout,
                              rasteriser=rast)
         return mesh.replace(name=good[j]), images, cached_eigenbasis(mesh.vertices, mesh.faces, cache_dir=cache_dir)

@@ -1,6 +1,8 @@
 """`mmbuild bench` runs end to end and prints every stage (timings are not asserted: speed is
 measured by the benchmark itself, never in tests)."""
 
+import math
+
 from mmbuild.bench import run_bench
 
 
@@ -13,5 +15,7 @@ def test_quick_bench_prints_every_stage():
                    "groupwise maps over 10 scans", "landmark transfer to one scan"):
         assert any(needle in s for s in stages), f"no row for {needle!r}"
     for r in rows:
+        # the cells are numbers; their size depends on the machine's load and is never asserted
         seconds, ratio = (float(x) for x in r.split("|")[4:6])
-        assert seconds > 0 and ratio > 0
+        assert math.isfinite(seconds) and math.isfinite(ratio)
+        assert seconds >= 0 and ratio >= 0

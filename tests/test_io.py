@@ -533,15 +533,17 @@ def test_lee_perry_smith_glb_with_external_texture():
     assert len(np.unique(m.vertices, axis=0)) == m.n_vertices  # seams merged
     assert (m.uv >= 0).all() and (m.uv <= 1).all()
     assert m.landmarks is None
-    # the file's UVs are OpenGL-style although glTF's are top-left (three.js example asset):
-    # front of the face, height y against texture v, spec reading vs flip_v=True
-    flipped = load_mesh(LEE / "LeePerrySmith.glb", texture=LEE / "Map-COL.jpg", flip_v=True)
-    np.testing.assert_array_equal(flipped.uv[:, 1], 1 - m.uv[:, 1])
+    # a texture given separately for a glTF mesh is applied the way three.js applies a separately
+    # loaded texture (OpenGL-style v), which is what this three.js example asset needs: by default,
+    # with no flag, texture v grows with height y on the front of the face; flip_v=False keeps
+    # glTF's own top-left reading, which turns the face upside down
+    spec = load_mesh(LEE / "LeePerrySmith.glb", texture=LEE / "Map-COL.jpg", flip_v=False)
+    np.testing.assert_array_equal(spec.uv[:, 1], 1 - m.uv[:, 1])
     pos = m.vertices[m.faces].reshape(-1, 3)
     front = pos[:, 2] > np.quantile(pos[:, 2], 0.8)
     corr = [np.corrcoef(pos[front, 1], mm.uv[mm.faces_uv].reshape(-1, 2)[front, 1])[0, 1]
-            for mm in (m, flipped)]
-    assert corr[0] < -0.7 and corr[1] > 0.7
+            for mm in (m, spec)]
+    assert corr[0] > 0.7 and corr[1] < -0.7
     assert load_mesh(LEE / "LeePerrySmith.glb").texture is None  # none embedded
 
 

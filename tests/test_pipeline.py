@@ -191,3 +191,55 @@ def test_user_template_mesh_gives_the_model_its_topology(tmp_path, gl_rasteriser
     err = gt_error(res)
     print(f"\nuser template ({tmpl.n_vertices} vertices): correspondence error mean {err.mean:.2f} mm")
     assert err.mean < 1.5
+
+
+STAGES = ("correspond", "unwrap", "align", "template", "resample", "model")
+
+
+def test_kill_9_at_each_stage_then_resume_gives_the_uninterrupted_model(tmp_path):
+    """A build killed with SIGKILL as it enters each stage, then run again, ends with the model
+    of an uninterrupted build (and no temporary file left behind). The kill comes when the
+    stage announces itself in the log: wherever the process is by then, the resumed build must
+    be the same, so the test does not depend on timing."""
+    import signal
+    import subprocess
+    import sys
+
+    from mmbuild.io import save_mesh_obj
+    from mmbuild.synth import make_face
+
+    scans = tmp_path / "scans"
+    scans.mkdir()
+    rng = np.random.default_rng(8)
+    for i in range(4):
+        face = make_face(identity=rng.standard_normal(10) if i else None, n_vertices=2500, pose="random",
+                         seed=80 + i).mesh.replace(name=f"s{i}")
+        save_mesh_obj(scans / f"s{i}.obj", face, landmarks=i < 3)  # s3 gets landmarks from functional maps
+    config = tmp_path / "build.toml"
+    config.write_text("size = 128\ntemplate_spacing = 2.0\nflow_rounds = 1\n")
+    cmd = [sys.executable, "-m", "mmbuild", "-v", "build", str(scans), "--config", str(config), "-q", "-o"]
+
+    def model(out):
+        with np.load(out / "model.npz", allow_pickle=False) as z:
+            return {k: z[k] for k in z.files}
+
+    ref_out = tmp_path / "uninterrupted"
+    subprocess.run(cmd + [str(ref_out)], check=True, capture_output=True)
+    ref = model(ref_out)
+    for stage in STAGES:
+        out = tmp_path / f"killed_at_{stage}"
+        proc = subprocess.Popen(cmd + [str(out)], stderr=subprocess.PIPE, stdout=subprocess.DEVNULL, text=True)
+        for line in proc.stderr:
+            if f"stage {stage}" in line:
+                proc.send_signal(signal.SIGKILL)
+                break
+        proc.stderr.close()
+        assert proc.wait() == -signal.SIGKILL, f"the build ended before stage {stage}"
+        assert not (out / "model.npz").exists() or stage == "model"
+        done = subprocess.run(cmd + [str(out)], capture_output=True, text=True)
+        assert done.returncode == 0, done.stderr
+        got = model(out)
+        assert got.keys() == ref.keys()
+        for k in ref:
+            np.testing.assert_array_equal(got[k], ref[k], err_msg=f"{k} after a kill at {stage}")
+        assert not list(out.rglob(".*.tmp*"))
