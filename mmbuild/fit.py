@@ -139,8 +139,8 @@ def fit_scan(model, reference: Reference, mesh: TexturedMesh, *, ridge: float | 
         raise InputError("model", f"has {model.mean_shape.shape[0]} vertices but the template has {t.n_vertices}: "
                                   "use the template.npz of the same build")
     if mesh.landmarks is None or mesh.landmarks.shape[0] != len(t.landmark_indices):
-        n = None if mesh.landmarks is None else mesh.landmarks.shape[0]
-        raise InputError(mesh.source, f"needs {len(t.landmark_indices)} landmarks to be fitted, has {n}")
+        has = "has no landmarks" if mesh.landmarks is None else f"has {mesh.landmarks.shape[0]}"
+        raise InputError(mesh.source, f"needs {len(t.landmark_indices)} landmarks to be fitted; it {has}")
     size = t.size
     images = unwrap_scan(mesh, projection=reference.layout.projection, size=size, layout=reference.layout,
                          rasteriser=rasteriser)

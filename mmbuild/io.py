@@ -112,10 +112,9 @@ def _inside(path: Path, target: Path, what: str, allow: bool) -> Path:
     """Refuse a file a scan refers to (texture, material library) outside the scan's folder tree."""
     if allow:
         return target
-    try:
-        ok = target.resolve().is_relative_to(path.parent.resolve())
-    except (OSError, RuntimeError):  # a symlink loop
-        raise InputError(path, f"{what} '{target}' cannot be resolved (a symbolic-link loop?)") from None
+    # lexically (``..`` and absolute paths), so a folder of symbolic links the user made still works
+    base = os.path.normpath(os.path.abspath(path.parent))
+    ok = os.path.normpath(os.path.abspath(target)).startswith(base + os.sep)
     if not ok:
         raise InputError(path, f"{what} '{target}' lies outside the scan's folder {path.parent}; refused "
                                "(allow_outside=True / --allow-outside-paths follows it)")

@@ -396,8 +396,9 @@ def _landmarked_scan(src, cfg: BuildConfig, transferred: np.ndarray | None) -> T
     if transferred is not None:
         mesh = mesh.replace(landmarks=transferred)
     if mesh.landmarks is None:
-        raise InputError(mesh.source, "has no landmarks (give a landmark file beside it, see "
-                                      "mmbuild.io.find_landmarks, or keep correspond on with a landmarked scan)")
+        raise InputError(mesh.source, "has no landmarks, and none were transferred to it (give a landmark file "
+                                      "beside it, see mmbuild.io.find_landmarks, or build it with at least one "
+                                      "usable landmarked scan and correspond on)")
     return check_scan(mesh, n_landmarks=cfg.n_landmarks, units=cfg.units)[0]
 
 
@@ -954,8 +955,8 @@ def template_from_mesh(path, layout: UVLayout, ref_lm: np.ndarray, size) -> Temp
 
     mesh = load_mesh(path)
     if mesh.landmarks is None or mesh.landmarks.shape[0] != ref_lm.shape[0]:
-        n = None if mesh.landmarks is None else mesh.landmarks.shape[0]
-        raise InputError(path, f"a template needs {ref_lm.shape[0]} landmarks, it has {n}")
+        has = "none" if mesh.landmarks is None else mesh.landmarks.shape[0]
+        raise InputError(path, f"a template needs {ref_lm.shape[0]} landmarks (a sidecar landmark file), it has {has}")
     pl = place(mesh, projection=layout.projection)
     to_px = lambda x: layout.uv_to_pixel(layout.to_uv(project(pl.apply(x), layout.projection)), size)  # noqa: E731
     warp = fit_tps(to_px(mesh.landmarks), ref_lm)

@@ -171,6 +171,16 @@ def test_fit_model_to_a_new_scan(builds, gl_rasteriser):
     mean_fit = fit_scan(res.model, ref, synth.make_face(n_vertices=15000, pose="random", seed=5).mesh,
                         rasteriser=gl_rasteriser)
     assert np.linalg.norm(mean_fit.alpha) < np.linalg.norm(fit.alpha) + 1.0
+    # a scan that covers a small part of the template (the chin only) is refused, not "fitted"
+    from mmbuild.mesh import InputError
+
+    keep = new.vertices[:, 1] < np.quantile(new.vertices[:, 1], 0.12)
+    faces = new.faces[keep[new.faces].all(1)]
+    used, inv = np.unique(faces, return_inverse=True)
+    chin = new.replace(vertices=new.vertices[used], faces=inv.reshape(-1, 3), uv=None, faces_uv=None,
+                       texture=None, vertex_colors=np.full((len(used), 3), 0.5), landmarks=new.landmarks)
+    with pytest.raises(InputError, match="covers only"):
+        fit_scan(res.model, ref, chin, rasteriser=gl_rasteriser)
 
 
 def test_user_template_mesh_gives_the_model_its_topology(tmp_path, gl_rasteriser):
