@@ -201,7 +201,19 @@ def grid_template(region: np.ndarray, *, spacing: float = 4.0, landmarks: np.nda
     keep = cent_in
     if lm_idx is not None:  # a landmark on a concave rim keeps the triangles that reach it
         keep = keep | np.isin(faces, lm_idx).any(axis=1)
-    faces = faces[keep & (edge < 3.0 * spacing)]
+    short = edge < 3.0 * spacing
+    if lm_idx is not None:
+        # a landmark whose every triangle is long (inner lips across an open mouth) keeps its
+        # shortest one: a landmark vertex is never dropped
+        lm_face = np.isin(faces, lm_idx)
+        kept = np.zeros(len(pts), bool)
+        kept[faces[keep & short].ravel()] = True
+        for v in np.unique(lm_idx[~kept[lm_idx]]):
+            cand = np.flatnonzero(lm_face.any(1) & (faces == v).any(1))
+            if len(cand):
+                short[cand[np.argmin(edge[cand])]] = True
+                keep[cand[np.argmin(edge[cand])]] = True
+    faces = faces[keep & short]
     faces = _orient_ccw_uv(pts, faces)
     used = np.zeros(len(pts), bool)
     used[faces.ravel()] = True

@@ -71,6 +71,8 @@ from mmbuild.mesh import InputError
 __all__ = [
     "TPS",
     "fit_tps",
+    "tps_smoother",
+    "gcv_regularisation",
     "dense_map",
     "identity_map",
     "warp_image",
@@ -165,7 +167,17 @@ class TPS:
         return float(np.einsum("ij,ik,kj->", self.weights, K, self.weights))
 
 
-def fit_tps(src, dst, *, regularisation: float = 0.0) -> TPS:
+def _regularisation_vector(regularisation, p: int) -> np.ndarray:
+    lam = np.asarray(regularisation, dtype=np.float64)
+    if lam.ndim == 0:
+        lam = np.full(p, float(lam))
+    if lam.shape != (p,) or not np.all(np.isfinite(lam)) or np.any(lam < 0):
+        raise InputError("regularisation", f"must be a finite number >= 0 or ({p},) of them, "
+                                           f"got {np.asarray(regularisation)!r}")
+    return lam
+
+
+def fit_tps(src, dst, *, regularisation=0.0) -> TPS:
     """Fit the thin-plate spline taking ``src[i]`` to ``dst[i]``.
 
     Solves Bookstein's bordered system in float64::
@@ -183,12 +195,15 @@ def fit_tps(src, dst, *, regularisation: float = 0.0) -> TPS:
         Control points (where the spline is anchored), ``p >= 3``, not all on one line.
     dst : (p, 2) array_like
         Their images.
-    regularisation : float
+    regularisation : float or (p,) float
         ``lambda >= 0``. 0 interpolates exactly; ``lambda > 0`` gives the smoothing spline that
         minimises ``sum |dst_i - f(src_i)|^2 + lambda * w^T K w`` and tends to the
         least-squares affine map as ``lambda -> inf``. ``lambda`` is in the units of ``K``
         (coordinate units squared): scaling all coordinates by ``s`` needs ``lambda * s^2``
         for the same fit. Duplicate control points are allowed only when ``lambda > 0``.
+        A vector gives every control point its own ``lambda_i`` (the spline minimises
+        ``sum |dst_i - f(src_i)|^2 / lambda_i + w^T K w``: ``lambda_i`` proportional to the
+        variance of point ``i``'s noise, 0 = interpolated exactly).
 
     Returns
     -------
@@ -207,9 +222,8 @@ def fit_tps(src, dst, *, regularisation: float = 0.0) -> TPS:
     p = src.shape[0]
     if p < 3:
         raise InputError("src", f"a thin-plate spline needs at least 3 points, got {p}")
-    lam = float(regularisation)
-    if not np.isfinite(lam) or lam < 0:
-        raise InputError("regularisation", f"must be a finite number >= 0, got {regularisation!r}")
+    lam_v = _regularisation_vector(regularisation, p)
+    lam = float(lam_v.max())
 
     centre = src.mean(axis=0)
     scale = float(np.sqrt(((src - centre) ** 2).sum(axis=1).mean()))
@@ -220,9 +234,9 @@ def fit_tps(src, dst, *, regularisation: float = 0.0) -> TPS:
     if sv[1] < 1e-9 * sv[0]:
         raise InputError("src", "control points are collinear: a thin-plate spline needs "
                                 "points spanning both directions")
-    if lam == 0.0:
+    if lam_v.min() == 0.0:
         d, idx = cKDTree(c).query(c, k=2)
-        dup = np.flatnonzero(d[:, 1] < 1e-9)
+        dup = np.flatnonzero((d[:, 1] < 1e-9) & (lam_v == 0.0) & (lam_v[idx[:, 1]] == 0.0))
         if dup.size:
             i = int(dup[0])
             raise InputError("src", f"control points {i} and {int(idx[i, 1])} coincide "
@@ -232,7 +246,7 @@ def fit_tps(src, dst, *, regularisation: float = 0.0) -> TPS:
     # Same spline in normalised coordinates c = (x - centre) / scale: K = scale^2 K' on the
     # constrained subspace, so lambda' = lambda / scale^2 and w = w' / scale^2.
     K = _kernel(_sq_dists(c, c))
-    K[np.diag_indices(p)] += lam / scale**2
+    K[np.diag_indices(p)] += lam_v / scale**2
     P = np.hstack([np.ones((p, 1)), c])
     L = np.zeros((p + 3, p + 3))
     L[:p, :p] = K
@@ -258,7 +272,102 @@ def fit_tps(src, dst, *, regularisation: float = 0.0) -> TPS:
              - (np.log(scale) / scale**2) * (w_n.T @ (src ** 2).sum(axis=1)))
     affine = np.vstack([const, lin])
     log.debug("fit_tps: %d points, lambda=%g, residual %.2e", p, lam, resid)
-    return TPS(control_points=src.copy(), weights=weights, affine=affine, regularisation=lam)
+    return TPS(control_points=src.copy(), weights=weights, affine=affine,
+               regularisation=lam if np.all(lam_v == lam) else float(lam_v.mean()))
+
+
+def tps_smoother(src, regularisation) -> np.ndarray:
+    """The influence ("hat") matrix of the smoothing TPS on fixed control points.
+
+    For ``f = fit_tps(src, dst, regularisation=lam)``, ``f(src) = A @ dst`` for any ``dst``.
+
+    Parameters
+    ----------
+    src : (p, 2) array_like
+    regularisation : float or (p,) float
+        As in :func:`fit_tps`.
+
+    Returns
+    -------
+    A : (p, p) float64
+        Symmetric for a scalar ``lambda``; ``trace(A)`` is the spline's degrees of freedom
+        (``p`` when interpolating, 3 in the affine limit).
+    """
+    src = _as_points(src, "src")
+    p = src.shape[0]
+    if p < 3:
+        raise InputError("src", f"a thin-plate spline needs at least 3 points, got {p}")
+    lam_v = _regularisation_vector(regularisation, p)
+    centre = src.mean(axis=0)
+    scale = float(np.sqrt(((src - centre) ** 2).sum(axis=1).mean()))
+    if scale == 0.0:
+        raise InputError("src", "all control points coincide")
+    c = (src - centre) / scale
+    K = _kernel(_sq_dists(c, c))
+    L = np.zeros((p + 3, p + 3))
+    L[:p, :p] = K + np.diag(lam_v / scale**2)
+    L[:p, p:] = np.hstack([np.ones((p, 1)), c])
+    L[p:, :p] = L[:p, p:].T
+    try:
+        M = np.linalg.inv(L)[:p, :p]
+    except np.linalg.LinAlgError as exc:
+        raise InputError("src", f"the thin-plate system is singular ({exc})") from None
+    # fitted = K w + P a = dst - Lambda w, and w = M dst
+    return np.eye(p) - (lam_v / scale**2)[:, None] * M
+
+
+def gcv_regularisation(src, dst, *, candidates=None, weights=None) -> tuple[float, float]:
+    """Smoothing ``lambda`` of a TPS chosen by generalised cross-validation, pooled over sets.
+
+    The noise of landmarks is independent from point to point, the shape differences they
+    measure are smooth: GCV (Craven & Wahba 1979) picks the ``lambda`` minimising
+    ``(RSS / (n p)) / (1 - tr(A) / p)^2`` summed over all point sets, so clean landmarks get
+    a nearly interpolating spline and noisy ones a smoothing one; the residual then
+    estimates the noise variance.
+
+    Parameters
+    ----------
+    src : (p, 2) array_like
+        Control points shared by every set (e.g. the reference landmarks).
+    dst : (N, p, 2) array_like
+        The sets' point positions (e.g. every scan's landmarks).
+    candidates : (k,) float, optional
+        ``lambda`` values to try (default: 0 and 40 values log-spaced over 1e-4 .. 1e3 times
+        the mean squared distance of ``src`` to its centroid).
+    weights : (p,) float, optional
+        Relative noise variance per point (``lambda_i = lambda * weights_i``); default 1.
+
+    Returns
+    -------
+    lam : float
+        The chosen ``lambda`` (in ``src`` units squared, as :func:`fit_tps` takes it).
+    sigma2 : float
+        Noise variance per coordinate estimated at it, ``RSS / (2 N (p - tr A))``.
+    """
+    src = _as_points(src, "src")
+    Y = np.asarray(dst, dtype=np.float64)
+    if Y.ndim == 2:
+        Y = Y[None]
+    p = src.shape[0]
+    if Y.ndim != 3 or Y.shape[1:] != (p, 2) or not np.all(np.isfinite(Y)):
+        raise InputError("dst", f"must have shape (N, {p}, 2) and be finite, got {Y.shape}")
+    w = np.ones(p) if weights is None else _regularisation_vector(weights, p)
+    s2 = float(((src - src.mean(0)) ** 2).sum(1).mean())
+    lams = (np.concatenate([[0.0], s2 * np.logspace(-4, 3, 40)]) if candidates is None
+            else np.asarray(candidates, dtype=np.float64).ravel())
+    best = (np.inf, 0.0, 0.0)
+    for lam in lams:
+        A = tps_smoother(src, lam * w) if lam > 0 else np.eye(p)
+        dof = p - float(np.trace(A))
+        if dof < 1e-6:
+            continue
+        rss = float(((Y - np.einsum("ij,njc->nic", A, Y)) ** 2).sum())
+        score = (rss / (Y.shape[0] * p)) / (dof / p) ** 2
+        if score < best[0]:
+            best = (score, float(lam), rss / (2 * Y.shape[0] * dof))
+    if not np.isfinite(best[0]):
+        return 0.0, 0.0
+    return best[1], best[2]
 
 
 def _check_shape(shape, name: str = "shape") -> tuple[int, int]:

@@ -105,3 +105,113 @@ def test_groupwise_flow_onto_the_landmarked_scans(target):
 def test_groupwise_flow_target_scans_are_checked():
     with pytest.raises(ValueError, match=r"target_scans must be a \(n_scans,\) = \(2,\) bool"):
         groupwise_flow(2, None, None, None, target_scans=np.array([False, False]))
+
+
+# --- landmarks as noisy observations ---------------------------------------------------------------
+
+
+def test_anchor_strength_removes_that_fraction_of_the_landmark_residual():
+    from mmbuild.align import anchor_map
+
+    size = (96, 96)
+    ref = np.random.default_rng(2).uniform(15, 80, (10, 2))
+    m = affine_map(size, np.eye(2), np.array([2.0, -1.0]))  # every landmark 2.24 px off
+    for strength in (0.0, 0.5, 1.0):
+        out = anchor_map(m, ref, ref, strength=strength)
+        assert np.allclose(map_points(out, ref) - ref, (1 - strength) * np.array([2.0, -1.0]), atol=1e-3)
+    with pytest.raises(ValueError, match="strength"):
+        anchor_map(m, ref, ref, strength=1.5)
+
+
+def test_landmark_noise_is_estimated_from_the_layouts_roughness():
+    from mmbuild.align import estimate_landmark_noise
+
+    rng = np.random.default_rng(5)
+    ref = rng.uniform(100, 400, (68, 2))
+    scans = np.stack([warp(ref * (1 + 0.03 * i)) for i in range(8)])  # smooth differences only
+    clean = estimate_landmark_noise(ref, scans, floor_px=0.0, flow_px=1.0)
+    assert clean.sigma_px < 0.3 and clean.anchor_strength > 0.9
+    noisy = estimate_landmark_noise(ref, scans + rng.normal(0, 3.0, scans.shape), floor_px=0.0, flow_px=1.0)
+    assert 2.0 < noisy.sigma_px < 4.0
+    assert noisy.tps_regularisation > 0 and noisy.anchor_strength < 0.2
+    # a floor larger than the noise: treated as exact
+    assert estimate_landmark_noise(ref, scans, floor_px=5.0, flow_px=1.0).tps_regularisation == 0.0
+
+
+def _one_person(n=5, size=256, seed=0):
+    """UV images of scans of one synthetic person (same skin), and their true landmark pixels."""
+    from mmbuild import synth
+    from mmbuild.align import flow_feature, landmark_pixels
+    from mmbuild.pipeline import reference_layout
+    from mmbuild.uvmap import unwrap_scan
+
+    layout = reference_layout("cylindrical")
+    rng = np.random.default_rng(seed)
+    ident = rng.normal(0, 1.0, 8)
+    feats, true_px = [], []
+    for i in range(n):
+        f = synth.make_face(identity=ident, expression=rng.uniform(0, 0.3, 3), n_vertices=8000, pose="random",
+                            seed=100 + i, texture_size=256, texture_seed=7)
+        im = unwrap_scan(f.mesh, projection="cylindrical", size=size, layout=layout)
+        feats.append((flow_feature(im.texture, im.normals, channels=("texture",)), im.mask))
+        true_px.append(landmark_pixels(im.placement.apply(f.mesh.landmarks), layout, (size, size)))
+    return layout, feats, np.stack(true_px)
+
+
+def _landmark_spread_mm(est, truth, ppm):
+    """Per-landmark inconsistency across scans (a common offset is no error), mm."""
+    e = est - truth
+    return float(np.linalg.norm(e - e.mean(0), axis=2).mean() / ppm)
+
+
+def test_consensus_re_estimation_reduces_injected_landmark_noise_on_one_person():
+    """Scans of one synthetic person with 2 mm RMS landmark noise: fusing the landmarks with
+    where the group's aligned maps put them (texture flow) removes much of the noise."""
+    from mmbuild.align import align_scans, estimate_landmark_noise, pixels_per_mm
+
+    size = 256
+    layout, feats, truth = _one_person(size=size)
+    ppm = pixels_per_mm(layout, (size, size))
+    rng = np.random.default_rng(1)
+    noisy = truth + rng.normal(0, np.sqrt(2.0) * ppm, truth.shape)  # 2 mm RMS in the image plane
+    ref = noisy.mean(0)
+    flow_px = 0.7 * ppm
+    noise = estimate_landmark_noise(ref, noisy, floor_px=0.0, flow_px=flow_px)
+    assert noise.sigma_px > flow_px  # noisy enough for a consensus pass
+    maps = {}
+    res = align_scans(noisy, ref, (size, size), lambda i: feats[i], maps.__getitem__, maps.__setitem__,
+                      noise=noise, flow_px=flow_px, consensus_passes=1, flow_rounds=2, flow_scale=1.0,
+                      flow_kwargs={"preset": "medium", "smooth": 0.02 * size, "max_flow_px": 0.03 * size})
+    before = _landmark_spread_mm(noisy, truth, ppm)
+    after = _landmark_spread_mm(res.landmarks, truth, ppm)
+    assert res.flowed and before > 1.3
+    assert after < 0.7 * before and after < 1.1
+
+
+def test_local_residual_is_exact_at_the_landmarks_and_fades_away_from_them():
+    from mmbuild.align import local_residual
+
+    rng = np.random.default_rng(6)
+    c = rng.uniform(60, 140, (30, 2))
+    r = rng.normal(0, 1.0, (30, 2))
+    d = local_residual(c, r, (200, 200), radius=6.0)
+    at = map_points(identity_map((200, 200)) + d, c) - c
+    assert np.abs(at - r).max() < 0.15
+    assert np.abs(d[:20]).max() < 1e-3 and np.abs(d[:, -20:]).max() < 1e-3  # > 3 radii away
+
+
+def test_smoothing_tps_with_local_residual_keeps_clean_landmarks():
+    """Clean landmarks through the smoothing TPS + local residual (anchor strength ~1) land
+    (nearly) where they were placed; noisy ones are smoothed."""
+    from mmbuild.align import LandmarkNoise, align_scans
+
+    rng = np.random.default_rng(7)
+    ref = rng.uniform(30, 130, (20, 2))
+    scan = warp(ref) + rng.normal(0, 0.5, ref.shape)  # fine structure the spline smooths
+    maps = {}
+    noise = LandmarkNoise(0.1, 200.0, 0.99)
+    align_scans(scan[None], ref, (160, 160), None, maps.__getitem__, maps.__setitem__, noise=noise,
+                flow=False, local_radius=6.0)
+    assert np.abs(map_points(maps[0], ref) - scan).max() < 0.1
+    align_scans(scan[None], ref, (160, 160), None, maps.__getitem__, maps.__setitem__, noise=noise, flow=False)
+    assert np.abs(map_points(maps[0], ref) - scan).mean() > 0.15  # the smoothing alone does not

@@ -97,3 +97,22 @@ def test_coincident_and_off_region_landmarks():
     # a TPS through coincident reference landmarks falls back to a smoothing spline
     m = tps_map(lm + [[1, 0], [3, 0], [0, 1], [0, 0]], lm, (h, w))
     assert np.isfinite(m).all()
+
+
+def test_landmark_across_an_open_mouth_keeps_a_triangle():
+    """A landmark in the middle of a hole wider than the longest allowed edge (inner lips
+    of an open mouth) stays a template vertex, joined by its shortest triangle."""
+    h = w = 128
+    yy, xx = np.mgrid[:h, :w]
+    r = np.hypot(xx - 64, yy - 64)
+    region = (r < 60) & (r > 14)  # a 28 px hole, spacing 4: edges longer than 12 px are dropped
+    region |= r < 1.5  # the landmark's own pixels (a sliver of lip across the opening)
+    lm = np.array([[64.0, 64.0], [30.0, 64.0], [98.0, 64.0], [64.0, 30.0]])
+    t = grid_template(region, spacing=4.0, landmarks=lm)
+    assert np.allclose(t.pixels[t.landmark_indices], lm)
+    used = np.zeros(t.n_vertices, bool)
+    used[t.faces.ravel()] = True
+    assert used[t.landmark_indices].all()
+    # only one long triangle is added for it
+    e = np.linalg.norm(t.pixels[t.faces] - t.pixels[np.roll(t.faces, 1, axis=1)], axis=2).max(1)
+    assert (e >= 12.0).sum() == 1

@@ -342,3 +342,64 @@ def test_uv_pixel_conversion():
     px = uv_to_pixel(uv, shape)
     np.testing.assert_allclose(px, [[0, 0], [99.5, 49.5], [199.5, 99.5]], atol=1e-12)
     np.testing.assert_allclose(pixel_to_uv(px, shape), uv, atol=1e-12)
+
+
+# --- landmarks as noisy observations: per-point smoothing and GCV ---------------------------------
+
+
+def _smooth_warp(p):
+    """An analytic face-scale warp (px): affine plus smooth bending."""
+    x, y = p[:, 0], p[:, 1]
+    return np.stack([1.03 * x + 0.04 * y + 5.0 + 6.0 * np.sin(x / 60.0) * np.cos(y / 70.0),
+                     -0.02 * x + 0.98 * y - 3.0 + 5.0 * np.sin(y / 50.0 + x / 90.0)], 1)
+
+
+def test_gcv_smoothing_tps_recovers_an_analytic_warp_from_noisy_points_better_than_exact():
+    from mmbuild.tps import gcv_regularisation
+
+    rng = np.random.default_rng(3)
+    src = rng.uniform(60, 450, (68, 2))
+    grid = np.stack(np.meshgrid(np.arange(60, 450, 10.0), np.arange(60, 450, 10.0)), -1).reshape(-1, 2)
+    truth = _smooth_warp(grid)
+    sigma = 3.0
+    dst = _smooth_warp(src)[None] + rng.normal(0, sigma, (6, 68, 2))
+    lam, s2 = gcv_regularisation(src, dst)
+    assert lam > 0
+    assert 0.6 * sigma < np.sqrt(s2) < 1.4 * sigma  # the residual estimates the noise
+    err_exact = np.mean([np.linalg.norm(fit_tps(src, d)(grid) - truth, axis=1).mean() for d in dst])
+    err_gcv = np.mean([np.linalg.norm(fit_tps(src, d, regularisation=lam)(grid) - truth, axis=1).mean()
+                       for d in dst])
+    assert err_gcv < 0.6 * err_exact
+    assert err_gcv < 0.7 * sigma * np.sqrt(2)  # better than the points themselves
+    # clean points: GCV's noise estimate is ~0 and the fit stays close to interpolation
+    lam0, s20 = gcv_regularisation(src, _smooth_warp(src)[None])
+    assert np.sqrt(s20) < 0.1
+    clean = _smooth_warp(src)
+    e0 = np.linalg.norm(fit_tps(src, clean)(grid) - truth, axis=1).mean()
+    assert np.linalg.norm(fit_tps(src, clean, regularisation=lam0)(grid) - truth, axis=1).mean() < 1.2 * e0 + 0.05
+
+
+def test_per_point_regularisation_trusts_the_confident_points():
+    from mmbuild.tps import tps_smoother
+
+    rng = np.random.default_rng(4)
+    src = rng.uniform(0, 200, (30, 2))
+    dst = _smooth_warp(src)
+    bad = np.zeros(30, bool)
+    bad[:6] = True
+    noisy = dst.copy()
+    noisy[bad] += rng.normal(0, 8.0, (6, 2))
+    lam = np.where(bad, 2e4, 0.0)  # exact at the good points, smoothing at the bad ones
+    t = fit_tps(src, noisy, regularisation=lam)
+    assert np.abs(t(src[~bad]) - noisy[~bad]).max() < 1e-6
+    assert np.linalg.norm(t(src[bad]) - dst[bad], axis=1).mean() < 0.5 * np.linalg.norm(
+        noisy[bad] - dst[bad], axis=1).mean()
+    # the hat matrix reproduces the fit, for scalar and per-point smoothing
+    for reg in (50.0, lam):
+        A = tps_smoother(src, reg)
+        assert np.allclose(A @ noisy, fit_tps(src, noisy, regularisation=reg)(src), atol=1e-6)
+    assert np.isclose(np.trace(tps_smoother(src, 1e12)), 3.0, atol=1e-3)  # affine limit
+    with pytest.raises(ValueError, match="regularisation"):
+        fit_tps(src, noisy, regularisation=-np.ones(30))
+    with pytest.raises(ValueError, match="regularisation"):
+        fit_tps(src, noisy, regularisation=np.ones(5))
