@@ -254,7 +254,7 @@ def run_bench(*, quick: bool = False, sizes=None, vertices=None, repeats: int | 
     if builds:
         import multiprocessing as mp
 
-        from mmbuild.cli import write_synthetic
+        from mmbuild.datasets import write_synthetic
 
         with tempfile.TemporaryDirectory() as tmp:
             tmp = Path(tmp)

@@ -17,25 +17,16 @@ import sys
 import time
 from pathlib import Path
 
+from mmbuild.io.files import write_failed
 from mmbuild.mesh import InputError
 
 log = logging.getLogger("mmbuild.cli")
 
 
-def _progress(iterable, desc: str, total=None, quiet=False):
-    from tqdm import tqdm
+def _progress(iterable, desc: str, quiet=False):
+    from mmbuild.progress import progress
 
-    return tqdm(iterable, desc=desc, total=total, disable=quiet, unit="scan", dynamic_ncols=True)
-
-
-def _write_failed(out: Path, failed: list) -> None:
-    from mmbuild.io import save_json
-
-    path = out / "failed.json"
-    if failed:
-        save_json(path, failed)
-    elif path.exists():
-        path.unlink()
+    return progress(not quiet)(iterable, desc=desc)
 
 
 def output_folder(path) -> Path:
@@ -101,7 +92,7 @@ def unwrap_files(paths, out, *, projection="cylindrical", size=1024, orientation
             except SCAN_FAULTS as exc:
                 log.error("skipping %s", exc if str(p) in str(exc) else f"{p}: {exc}")
                 failed.append({"scan": str(p), "error": str(exc)})
-    _write_failed(out, failed)
+    write_failed(out, failed)
     return done, failed
 
 
@@ -119,38 +110,10 @@ def _cmd_unwrap(args) -> int:
     return 0 if not failed else 1
 
 
-def write_synthetic(out, *, n=5, n_vertices=30000, seed=0, mouth_hole=False, noise_mm=0.0,
-                    atlas="shuffled", quiet=False) -> list:
-    """Write ``n`` built-in synthetic scans (OBJ + MTL + PNG + landmarks + ground truth)."""
-    import numpy as np
-
-    from mmbuild.io import save_landmarks, save_mesh_obj
-    from mmbuild.synth import make_face
-
-    if not 1 <= int(n) <= 100000:
-        raise InputError("-n", f"must be between 1 and 100000 scans, got {n}")
-    if not 1000 <= int(n_vertices) <= 5_000_000:
-        raise InputError("--vertices", f"must be between 1000 and 5000000, got {n_vertices}")
-    if not (0 <= float(noise_mm) <= 10):
-        raise InputError("--noise", f"must be between 0 and 10 mm, got {noise_mm}")
-    out = output_folder(out)
-    rng = np.random.default_rng(seed)
-    paths = []
-    for i in _progress(range(n), "synth", quiet=quiet):
-        face = make_face(identity=rng.standard_normal(10) if i else None, n_vertices=n_vertices,
-                         mouth_hole=mouth_hole, noise_mm=noise_mm, pose="random",
-                         seed=int(rng.integers(2**31)), atlas=atlas)
-        name = f"face_{i:03d}"
-        mesh = face.mesh.replace(name=name)
-        obj = out / f"{name}.obj"
-        save_mesh_obj(obj, mesh)
-        save_landmarks(out / f"{name}.ljson", mesh.landmarks)
-        np.save(out / f"{name}.gt_st.npy", face.st)
-        paths.append(obj)
-    return paths
-
-
 def _cmd_synth(args) -> int:
+    from mmbuild.datasets import write_synthetic
+
+    output_folder(args.output)
     paths = write_synthetic(args.output, n=args.n, n_vertices=args.vertices, seed=args.seed,
                             mouth_hole=args.mouth_hole, noise_mm=args.noise, quiet=args.quiet)
     print(f"wrote {len(paths)} synthetic scan(s) into {args.output}")
@@ -161,7 +124,9 @@ def _cmd_demo(args) -> int:
     """Synthetic textured, landmarked scans on disk -> the whole build -> model files."""
     from mmbuild.pipeline import BuildConfig, build, discover_scans
 
-    out = Path(args.output)
+    from mmbuild.datasets import write_synthetic
+
+    out = output_folder(args.output)
     t0 = time.perf_counter()
     write_synthetic(out / "scans", n=args.n, n_vertices=args.vertices, seed=args.seed, quiet=args.quiet)
     cfg = BuildConfig(size=args.size, template_spacing=args.size / 256)
@@ -255,7 +220,7 @@ def _cmd_correspond(args) -> int:
         except SCAN_FAULTS as exc:
             skip(src, exc)
     if ref is None:
-        _write_failed(out, failed)
+        write_failed(out, failed)
         raise InputError(args.scans_dir, "no scan in it has usable landmarks (one landmarked reference is needed)")
     todo = [s for s in scans if s.path in marked and s is not ref_src and (args.all or not marked[s.path])]
     cache = out / "eigenbasis"
@@ -287,7 +252,7 @@ def _cmd_correspond(args) -> int:
         save_landmarks(out / f"{src.name}.ljson", r.landmarks)
         save_npy(out / f"{src.name}.fmap.npy", r.C_rs)
         save_npy(out / f"{src.name}.p2p.npy", r.p2p_rs)
-    _write_failed(out, failed)
+    write_failed(out, failed)
     print(f"{mode} functional maps from {ref_src.path.name} to {len(ok)} scan(s): landmarks (.ljson), "
           f"maps C_rs (.fmap.npy) and point maps p2p_rs (.p2p.npy) in {out}" +
           (f"; {len(failed)} failed (see {out / 'failed.json'})" if failed else ""))
@@ -330,8 +295,26 @@ def _cmd_fit(args) -> int:
                 "alpha": res.alpha.tolist(), "beta": None if res.beta is None else res.beta.tolist()})
             print(f"{p}: rms {res.rms:.3f} mm (fitted model to registered scan), "
                   f"{100 * res.present.mean():.1f}% of the template covered")
-    _write_failed(out, failed)
+    write_failed(out, failed)
     return 0 if not failed else 1
+
+
+def _cmd_evaluate(args) -> int:
+    """Compactness, generalisation and specificity of a built model -> metrics.json."""
+    from mmbuild.evaluate import evaluate_build
+    from mmbuild.io import save_json
+
+    m = evaluate_build(args.model_dir, max_components=args.max_components, n_samples=args.samples)
+    out = output_folder(args.output or args.model_dir)
+    save_json(out / "metrics.json", m.to_dict())
+    s = m.shape
+    print(f"{m.n_scans} scans, {100 * m.vertex_share:.0f}% of the template in every scan; shape, k = 1..{s.k[-1]}:")
+    for k in sorted({1, min(5, int(s.k[-1])), int(s.k[-1])}):
+        i = k - 1
+        print(f"  k={k}: compactness {s.compactness[i]:.3f}, generalisation {s.generalisation[i]:.3f} mm, "
+              f"specificity {s.specificity[i]:.3f} mm")
+    print(f"-> {out / 'metrics.json'}")
+    return 0
 
 
 def _cmd_bench(args) -> int:
@@ -345,28 +328,26 @@ class _Help(argparse.ArgumentDefaultsHelpFormatter, argparse.RawDescriptionHelpF
     """Every option shows its default."""
 
 
-def _positive_int(lo: int, hi: int):
-    def parse(text: str) -> int:
+def _ranged(cast, lo, hi, what: str):
+    """An argparse type: ``cast(text)`` within ``[lo, hi]``."""
+    def parse(text: str):
         try:
-            v = int(text)
+            v = cast(text)
         except ValueError:
-            raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
+            raise argparse.ArgumentTypeError(f"expected {what}, got {text!r}") from None
         if not lo <= v <= hi:
-            raise argparse.ArgumentTypeError(f"must be between {lo} and {hi}, got {v}")
+            fmt = "d" if cast is int else "g"
+            raise argparse.ArgumentTypeError(f"must be between {lo:{fmt}} and {hi:{fmt}}, got {v:{fmt}}")
         return v
     return parse
+
+
+def _positive_int(lo: int, hi: int):
+    return _ranged(int, lo, hi, "an integer")
 
 
 def _number(lo: float, hi: float):
-    def parse(text: str) -> float:
-        try:
-            v = float(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
-        if not lo <= v <= hi:
-            raise argparse.ArgumentTypeError(f"must be between {lo:g} and {hi:g}, got {v:g}")
-        return v
-    return parse
+    return _ranged(float, lo, hi, "a number")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -475,6 +456,15 @@ def build_parser() -> argparse.ArgumentParser:
     ft.add_argument("--min-coverage", dest="min_coverage", type=_number(0, 1), default=0.3,
                     help="smallest fraction of the template a scan must cover to be fitted")
     ft.set_defaults(func=_cmd_fit)
+
+    ev = command("evaluate", "compactness, generalisation and specificity of a built model")
+    ev.add_argument("model_dir", type=Path, help="a build output folder")
+    ev.add_argument("-o", "--output", type=Path, default=None, help="where metrics.json goes (default: MODEL_DIR)")
+    ev.add_argument("--max-components", dest="max_components", type=_positive_int(1, 10000), default=20,
+                    help="largest k (at most the number of scans - 2)")
+    ev.add_argument("--samples", type=_positive_int(1, 100000), default=200,
+                    help="random model instances for the specificity")
+    ev.set_defaults(func=_cmd_evaluate)
 
     b = command("bench", "print a timing table of the pipeline stages")
     b.add_argument("--quick", action="store_true", help="small sizes only (a smoke run)")

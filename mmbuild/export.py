@@ -35,18 +35,16 @@ so a failed write never leaves a partial file.
 
 from __future__ import annotations
 
-import contextlib
 import json
 import logging
-import os
 import time
-import uuid
 from pathlib import Path
 
 import h5py
 import numpy as np
 
 from mmbuild import __version__
+from mmbuild.io.files import atomic_path
 from mmbuild.mesh import InputError
 from mmbuild.model import Model
 
@@ -66,29 +64,6 @@ _SHAPE_REPRESENTER = "gravis::MeshShapeRepresenter"
 _COLOR_REPRESENTER = "gravis::MeshColorRepresenter"
 _NPZ_FORMAT = "mmbuild-model"
 _NPZ_VERSION = 1
-
-
-# --------------------------------------------------------------------------------------
-# Atomic writes
-# --------------------------------------------------------------------------------------
-
-@contextlib.contextmanager
-def _atomic_target(path):
-    """Yield a fresh temporary path next to ``path``; rename it onto ``path`` on success."""
-    path = Path(path)
-    parent = path.parent
-    if not parent.is_dir():
-        raise InputError(path, f"cannot write: the folder {str(parent)!r} does not exist")
-    tmp = parent / f".{path.name}.{uuid.uuid4().hex[:12]}.part"
-    try:
-        yield tmp
-        try:
-            os.replace(tmp, path)
-        except OSError as e:
-            raise InputError(path, f"cannot write: {e.strerror or e}") from e
-    finally:
-        with contextlib.suppress(FileNotFoundError):
-            os.unlink(tmp)
 
 
 # --------------------------------------------------------------------------------------
@@ -215,7 +190,7 @@ def save_statismo(path, model: Model, *, metadata: dict | None = None) -> Path:
         return {"mmbuildVersion": __version__, "alignment": model.alignment,
                 "numberOfComponents": str(k), "noiseVariance": repr(float(part_noise))}
 
-    with _atomic_target(path) as tmp:
+    with atomic_path(path) as tmp:
         with h5py.File(tmp, "w-") as f:
             version = f.create_group("version")
             _write_int(version, "majorVersion", STATISMO_VERSION[0])
@@ -419,7 +394,7 @@ def save_npz(path, model: Model) -> Path:
                           else np.zeros(0, np.int64)),
         alignment=np.array(model.alignment),
     )
-    with _atomic_target(path) as tmp:
+    with atomic_path(path) as tmp:
         with open(tmp, "xb") as fh:
             np.savez(fh, **arrays)
     log.info("save_npz: wrote %s (%d vertices)", path, n)

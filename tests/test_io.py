@@ -12,7 +12,6 @@ import numpy as np
 import pytest
 
 from mmbuild.io import (
-    _atomic_write,
     find_landmarks,
     load_image,
     load_landmark_indices,
@@ -23,6 +22,7 @@ from mmbuild.io import (
     save_mesh_ply,
     write_image,
 )
+from mmbuild.io.files import _atomic_write
 from mmbuild.mesh import InputError, TexturedMesh
 
 DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
@@ -141,7 +141,7 @@ def test_write_image_refuses_bad_arguments(tmp_path):
         write_image(tmp_path / "a.png", np.full((2, 2), np.nan))
     with pytest.raises(ValueError, match="channels"):
         write_image(tmp_path / "a.exr", a, channels=("R", "G"))
-    with pytest.raises(FileNotFoundError, match="does not exist"):
+    with pytest.raises(InputError, match="does not exist"):
         write_image(tmp_path / "no" / "a.png", a)
     assert list(tmp_path.iterdir()) == []
 

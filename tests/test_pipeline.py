@@ -43,6 +43,19 @@ def test_correspondence_error_below_1mm_and_flow_helps(builds):
     assert flow.mean < tps.mean
 
 
+def test_evaluate_a_built_model(builds, tmp_path, capsys):
+    """`mmbuild evaluate` on a build writes metrics.json whose curves behave as metrics must."""
+    from mmbuild.cli import main
+
+    assert main(["evaluate", str(builds[True][1]), "-o", str(tmp_path), "--samples", "50"]) == 0
+    m = json.loads((tmp_path / "metrics.json").read_text())
+    assert m["n_scans"] == 10 and m["shape"]["k"] == list(range(1, 9)) and "color" in m
+    c, g = np.array(m["shape"]["compactness"]), np.array(m["shape"]["generalisation_mm"])
+    assert np.all(np.diff(c) > 0) and c[-1] <= 1 and np.all(np.diff(g) < 0) and g[0] > 0
+    assert np.all(np.array(m["shape"]["specificity_mm"]) > 0)
+    assert "compactness" in capsys.readouterr().out
+
+
 def test_registered_meshes_lie_on_their_scans_in_the_scan_frame(builds, database):
     from mmbuild.io import load_mesh
     from mmbuild.mesh import closest_points
@@ -116,7 +129,7 @@ def test_learned_shape_space_spans_the_identity_variation(builds):
 
 
 def _write_scans(folder, n, seed):
-    from mmbuild.cli import write_synthetic
+    from mmbuild.datasets import write_synthetic
 
     return write_synthetic(folder, n=n, n_vertices=6000, seed=seed, quiet=True)
 
