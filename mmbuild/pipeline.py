@@ -34,13 +34,14 @@ from pathlib import Path
 import numpy as np
 
 from mmbuild.io import MESH_SUFFIXES, save_npy, save_npz, save_text
-from mmbuild.align import flow_feature, groupwise_flow, landmark_pixels, map_points, reference_landmarks, tps_map
+from mmbuild.align import (TPSFailure, align_scans, estimate_landmark_noise, flow_feature, landmark_pixels,
+                           pixels_per_mm, reference_landmarks, texture_agreement)
 from mmbuild.checks import check_scan
 from mmbuild.mesh import InputError, MmbuildError, TexturedMesh
 from mmbuild.placement import place
 from mmbuild.scans import ScanSource, discover_scans, has_landmarks, load_source, source_label
 from mmbuild.resample import Template, grid_template, resample
-from mmbuild.tps import warp_mask
+from mmbuild.tps import warp_image, warp_mask
 from mmbuild.unwrap import UVLayout, auto_layout
 from mmbuild.uvmap import load_uv_images, save_uv_images, unwrap_scan
 
@@ -50,6 +51,9 @@ __all__ = ["MESH_SUFFIXES", "SCAN_FAULTS", "BuildConfig", "BuildResult", "ScanSo
 log = logging.getLogger(__name__)
 
 _CACHE_VERSION = "1"
+#: beyond the landmarks the shared template region keeps the surface facing the cylinder's
+#: side more than its axis (|n_y| <= cos 45°)
+_END_ON = float(np.sqrt(0.5))
 
 #: what a bad scan raises (a programming error is none of these and still fails loudly)
 SCAN_FAULTS = (MmbuildError, ValueError, OSError, np.linalg.LinAlgError)
@@ -108,11 +112,47 @@ class BuildConfig:
         TPS control points (:func:`mmbuild.align.feature_control_points`). Made for
         several scans of one person (expressions): different people share no skin
         detail and get few matches.
+    landmark_noise : {"auto", "off"}
+        ``"auto"``: the landmarks are noisy observations — their noise is estimated from
+        the roughness of the scans' landmark layouts (a smoothing TPS whose λ is chosen by
+        generalised cross-validation over the group,
+        :func:`mmbuild.align.estimate_landmark_noise`); the landmark TPS smooths by that λ
+        and the flow is anchored only as strongly as the landmarks deserve. ``"off"``: the
+        TPS interpolates the landmarks and the flow keeps them exactly.
+    landmark_noise_floor : float
+        Part of that roughness (mm per axis) not counted as noise.
+    landmark_flow_error : float
+        Error (mm per axis) assumed of a landmark read off the aligned maps, against
+        which the landmarks are weighed.
+    landmark_consensus_passes : int
+        When the landmarks are noisier than ``landmark_flow_error`` and the flow runs:
+        passes that fuse each scan's landmarks with where the group's aligned maps put
+        them, then redo TPS + flow (:func:`mmbuild.align.consensus_landmarks`).
+    landmark_local_radius : float
+        With a smoothing landmark TPS, each landmark's residual (the part of its position
+        the smooth spline does not follow) is added back within about this radius (mm),
+        weighted like the anchors: clean landmarks stay exact, the map far from them keeps
+        the smooth spline (:func:`mmbuild.align.local_residual`); 0 = off.
+    flow_skin_check : bool
+        Run the flow only when the scans' skin detail agrees once aligned (scans of one
+        person, :func:`mmbuild.align.texture_agreement`). Between different people the
+        flow measured worse than the landmark TPS alone on every shape or texture channel.
+    flow_skin_threshold : float
+        Median skin-detail correlation from which the flow runs (different people ~0,
+        one person ~0.5-0.8).
     template_spacing : float
         Template grid step in UV pixels.
     template_coverage : float
         A reference pixel joins the template region if at least this fraction
         of the scans covers it.
+    template_region : {"shared", "all", "face"}
+        ``"all"``: every reference pixel enough scans cover, except, beyond the landmark
+        hull, surface the cylinder sees end-on (normals within 45° of its axis; the
+        spherical projection has no such exception);
+        ``"shared"``: the same down to the jaw line (forehead to the hairline, temples and
+        sides where the scans reach them, not under the chin, where the landmark TPS only
+        extrapolates); ``"face"``: only the landmark hull extended up over the forehead
+        (brows to chin).
     template : str or None
         A template mesh file with landmarks (sidecar) to use instead of the
         regular UV grid: it is placed and unwrapped like a scan and moved onto the
@@ -158,8 +198,16 @@ class BuildConfig:
     flow_target_rounds: int = 1
     align_passes: int = 2
     feature_matches: bool = False
+    landmark_noise: str = "auto"
+    landmark_noise_floor: float = 0.0
+    landmark_flow_error: float = 1.0
+    landmark_consensus_passes: int = 1
+    landmark_local_radius: float = 2.0
+    flow_skin_check: bool = True
+    flow_skin_threshold: float = 0.25
     template_spacing: float = 4.0
     template_coverage: float = 0.9
+    template_region: str = "shared"
     template: str | None = None
     gpa: str = "similarity"
     variance_fraction: float = 0.99
@@ -200,7 +248,9 @@ class BuildConfig:
     def align_key(self) -> dict:
         keys = ("tps_regularisation", "tps_stride", "flow", "flow_rounds", "flow_scale", "flow_method",
                 "flow_preset", "flow_channels", "flow_max", "flow_smooth", "flow_anchor", "flow_target",
-                "flow_target_rounds", "align_passes", "feature_matches")
+                "flow_target_rounds", "align_passes", "feature_matches", "landmark_noise",
+                "landmark_noise_floor", "landmark_flow_error", "landmark_consensus_passes", "landmark_local_radius", "flow_skin_check",
+                "flow_skin_threshold")
         return {k: self.to_dict()[k] for k in keys}
 
 
@@ -224,8 +274,16 @@ _RULES = {
     "flow_target_rounds": ("int", 0, 20),
     "align_passes": ("int", 1, 10),
     "feature_matches": ("bool",),
+    "landmark_noise": ("choice", ("auto", "off")),
+    "landmark_noise_floor": ("float", 0.0, 100.0),
+    "landmark_flow_error": ("float", 1e-3, 100.0),
+    "landmark_consensus_passes": ("int", 0, 10),
+    "landmark_local_radius": ("float", 0.0, 1000.0),
+    "flow_skin_check": ("bool",),
+    "flow_skin_threshold": ("float", -1.0, 1.0),
     "template_spacing": ("float", 0.25, 256.0),
     "template_coverage": ("float", 1e-6, 1.0),
+    "template_region": ("choice", ("shared", "all", "face")),
     "template": ("str?",),
     "gpa": ("choice", ("similarity", "rigid", "none")),
     "variance_fraction": ("float", 1e-6, 1.0),
@@ -576,9 +634,20 @@ def build(scans, out, config: BuildConfig | None = None, *, attributes=None, pro
     log.info("stage template")
     t0 = time.perf_counter()
     coverage = np.zeros(size, np.float64)
+    axial = np.zeros(size, np.float64)
     for j in bar(range(n), desc="template"):
-        coverage += warp_mask(uv(j).mask, np.load(map_file(good[j]), allow_pickle=False))
-    region = _face_region(coverage >= cfg.template_coverage * n, ref_lm)
+        m_j = np.load(map_file(good[j]), allow_pickle=False)
+        wm = warp_mask(uv(j).mask, m_j)
+        coverage += wm
+        if cfg.template_region != "face" and cfg.projection == "cylindrical":
+            nrm = warp_image(uv(j).normals, m_j, mask=uv(j).mask)
+            axial += np.where(wm, np.abs(np.nan_to_num(nrm[:, :, 1])), 0.0)
+    covered = coverage >= cfg.template_coverage * n
+    # beyond the landmarks, where the cylinder sees the surface end-on (under the chin, the
+    # top of the head) a UV pixel spans millimetres of surface and nothing anchors the map
+    facing = (axial / np.maximum(coverage, 1) <= _END_ON
+              if cfg.template_region != "face" and cfg.projection == "cylindrical" else None)
+    region = _face_region(covered, ref_lm, cfg.template_region, facing=facing)
     if cfg.template:
         template = template_from_mesh(cfg.template, layout, ref_lm, size)
     else:
@@ -717,10 +786,6 @@ def _align(good, trusted, lm_px, ref_lm, map_file, uv, scans, ok_idx, transferre
         extra = _feature_control_points(scans, ok_idx, good, trusted, lm_px, ref_lm,
                                         transferred, layout, size, out, cfg, bar, rasteriser)
     work = {j: out / "cache" / good[j] / "map-work.npy" for j in range(n)}
-    lm_cur = lm_px.copy()
-    use_flow = cfg.flow and cfg.flow_rounds > 0
-    # more passes only help scans whose landmarks came from functional maps
-    passes = cfg.align_passes if use_flow and not trusted.all() else 1
 
     def load(j):
         im = uv(j)
@@ -731,28 +796,45 @@ def _align(good, trusted, lm_px, ref_lm, map_file, uv, scans, ok_idx, transferre
                    "max_flow_px": cfg.flow_max * cfg.size * cfg.flow_scale,
                    "smooth": cfg.flow_smooth * cfg.size * cfg.flow_scale}
     target = trusted if cfg.flow_target == "landmarked" and trusted.any() else None
-    history = []
-    for p in range(passes):
-        for j in bar(range(n), desc="tps" if passes == 1 else f"tps {p + 1}/{passes}"):
-            try:
-                m = tps_map(lm_cur[j], ref_lm, size, regularisation=cfg.tps_regularisation, stride=cfg.tps_stride,
-                            extra=extra.get(j))
-            except (MmbuildError, ValueError, np.linalg.LinAlgError) as exc:
-                raise _ScanFault(j, InputError(source_label(scans[ok_idx[j]]),
-                                               f"its landmark thin-plate spline failed ({exc})")) from None
-            save_npy(work[j], m)
-        if not use_flow:
-            break
-        history += groupwise_flow(n, load, lambda j: np.load(work[j], allow_pickle=False),
-                                  lambda j, m: save_npy(work[j], m), rounds=cfg.flow_rounds,
-                                  scale=cfg.flow_scale, flow_kwargs=flow_kwargs,
-                                  anchors=(ref_lm, lm_cur, trusted) if cfg.flow_anchor else None,
-                                  target_scans=target, target_rounds=cfg.flow_target_rounds, progress=bar)
-        if p + 1 < passes:
-            # functional-map landmarks re-read from the aligned maps: where the
-            # reference landmarks land in each scan after the flow
-            for j in np.flatnonzero(~trusted):
-                lm_cur[j] = map_points(np.load(work[j], allow_pickle=False), ref_lm)
+    ppm = pixels_per_mm(layout, size)
+    flow_px = cfg.landmark_flow_error * ppm
+    noise = None
+    if cfg.landmark_noise == "auto" and trusted.sum() >= 3:
+        noise = estimate_landmark_noise(ref_lm, lm_px[trusted], floor_px=cfg.landmark_noise_floor * ppm,
+                                        flow_px=flow_px)
+        log.info("landmark noise %.2f mm per axis: TPS smoothing %.3g px², anchor strength %.2f",
+                 noise.sigma_px / ppm, noise.tps_regularisation, noise.anchor_strength)
+
+    def skin_gate():
+        from scipy.spatial import cKDTree
+
+        # skin detail of one person agrees, of different people not (about 0); brows,
+        # lash lines and lips near the landmarks are shared by everyone and left out
+        yy, xx = np.mgrid[: size[0], : size[1]]
+        near = cKDTree(ref_lm).query(np.stack([xx.ravel(), yy.ravel()], 1), distance_upper_bound=8.0 * ppm)[0]
+        sel = np.unique(np.linspace(0, n - 1, min(n, 12)).round().astype(int))  # bounded memory
+        agree = texture_agreement(len(sel), lambda k: (uv(sel[k]).texture, uv(sel[k]).mask),
+                                  lambda k: np.load(work[sel[k]], allow_pickle=False), sigma=0.5 * ppm,
+                                  exclude=np.isfinite(near).reshape(size))
+        med = float(np.nanmedian(agree)) if np.isfinite(agree).any() else 0.0
+        log.info("skin-detail agreement between the scans %.2f (flow from %.2f)", med, cfg.flow_skin_threshold)
+        return med >= cfg.flow_skin_threshold
+
+    gate = skin_gate if cfg.flow_skin_check and "texture" in cfg.flow_channels and n >= 2 else None
+    try:
+        ares = align_scans(lm_px, ref_lm, size, load, lambda j: np.load(work[j], allow_pickle=False),
+                           lambda j, m: save_npy(work[j], m), trusted=trusted, noise=noise, flow_px=flow_px,
+                           consensus_passes=cfg.landmark_consensus_passes, passes=cfg.align_passes,
+                           tps_regularisation=cfg.tps_regularisation, tps_stride=cfg.tps_stride, extra=extra,
+                           flow=cfg.flow, flow_rounds=cfg.flow_rounds, flow_scale=cfg.flow_scale,
+                           flow_kwargs=flow_kwargs, anchor=cfg.flow_anchor, target_scans=target,
+                           target_rounds=cfg.flow_target_rounds, flow_gate=gate,
+                           local_radius=cfg.landmark_local_radius * ppm if cfg.landmark_local_radius > 0 else None,
+                           progress=bar)
+    except TPSFailure as exc:
+        raise _ScanFault(exc.index, InputError(source_label(scans[ok_idx[exc.index]]),
+                                               f"its landmark thin-plate spline failed ({exc.error})")) from None
+    history = ares.history
     for j in range(n):
         for old in (out / "cache" / good[j]).glob("map-*.npy"):
             if old != work[j]:
@@ -966,9 +1048,11 @@ def template_from_mesh(path, layout: UVLayout, ref_lm: np.ndarray, size) -> Temp
                     size=tuple(size))
 
 
-def _face_region(covered: np.ndarray, ref_lm: np.ndarray) -> np.ndarray:
-    """Reference pixels covered by enough scans, inside the landmark hull extended up over
-    the forehead; the largest connected piece."""
+def _face_region(covered: np.ndarray, ref_lm: np.ndarray, crop: str = "face", *,
+                 facing: np.ndarray | None = None) -> np.ndarray:
+    """The template region: reference pixels covered by enough scans, cropped by ``crop``
+    (see ``BuildConfig.template_region``; ``facing``: pixels whose surface faces the
+    cylinder's side), the largest connected piece with its holes filled where covered."""
     from scipy import ndimage
     from scipy.spatial import ConvexHull
     from skimage.draw import polygon
@@ -986,6 +1070,17 @@ def _face_region(covered: np.ndarray, ref_lm: np.ndarray) -> np.ndarray:
     inside = np.zeros((h, w), bool)
     inside[rr, cc] = True
     region = covered & inside
+    if crop != "face":
+        # beyond the landmark hull: only surface facing the cylinder's side more than its
+        # axis (a UV pixel end-on spans millimetres and nothing anchors the map there)
+        region = covered & (inside | (True if facing is None else facing))
+    if crop == "shared":
+        # and not under the chin: below the jaw line the landmark TPS only extrapolates
+        # (there the spread measured 3-7 mm on ICT-FaceKit scans)
+        jaw = lm[:17] if lm.shape[0] == 68 else lm[lm[:, 1] > np.percentile(lm[:, 1], 80)]
+        jaw = jaw[np.argsort(jaw[:, 0])]
+        below_jaw = np.interp(np.arange(w), jaw[:, 0], jaw[:, 1]) + 0.04 * height
+        region &= np.arange(h)[:, None] <= below_jaw[None, :]
     lab, k = ndimage.label(region)
     if k == 0:
         raise MmbuildError("no reference pixel is covered by enough scans to form a template "

@@ -653,17 +653,26 @@ class _Palette:
     spot_r: np.ndarray        # (s,)
     spot_dark: np.ndarray     # (s,)
     spot_tree: cKDTree
+    tone: np.ndarray          # (3,) base skin colour
+    brow: np.ndarray          # (3,) brow colour
+    lips: float               # lip colour factor
 
 
-@lru_cache(maxsize=2)
-def _palette(data: IctData) -> _Palette:
-    rng = np.random.default_rng(68_2024)  # fixed: the texture is part of the anatomy
+@lru_cache(maxsize=64)
+def _palette(data: IctData, variant: int | None = None) -> _Palette:
+    # variant None: fixed (the texture is part of the anatomy); an int: one person's own skin
+    # (tone, tone waves, pores, spots and brow / lip shading differ; eyes, brows and lips stay
+    # on the same anatomy)
+    rng = np.random.default_rng(68_2024 if variant is None else (68_2024, 1 + int(variant)))
     lm = data.neutral[data.landmarks68]
     cheeks = np.stack([(lm[2] + lm[31] + lm[41]) / 3.0, (lm[14] + lm[35] + lm[46]) / 3.0])
     dirs = rng.standard_normal((6, 3))
     dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
     wavelengths = np.array([75.0, 45.0, 30.0, 4.7, 3.4, 2.5])   # tone variation, then pores
     amps = np.array([0.035, 0.025, 0.015, 0.014, 0.012, 0.01])
+    if variant is not None:
+        wavelengths = wavelengths * rng.uniform(0.8, 1.25, 6)
+        amps = amps * rng.uniform(0.6, 1.5, 6)
     waves = dirs * (2 * np.pi / wavelengths)[:, None]
     # spots: uniform over the face surface
     F = data.triangles[data.face_triangles]
@@ -674,11 +683,19 @@ def _palette(data: IctData) -> _Palette:
     su, v = np.sqrt(rng.uniform(size=s)), rng.uniform(size=s)
     b = np.stack([1.0 - su, su * (1.0 - v), su * v], 1)
     spots = np.einsum("nj,njc->nc", b, P[F[fi]])
-    return _Palette(lm, cheeks, waves, rng.uniform(0, 2 * np.pi, len(waves)), amps, spots,
-                    rng.uniform(0.6, 2.0, s), rng.uniform(0.12, 0.4, s), cKDTree(spots))
+    phases = rng.uniform(0, 2 * np.pi, len(waves))
+    spot_r, spot_dark = rng.uniform(0.6, 2.0, s), rng.uniform(0.12, 0.4, s)
+    if variant is None:
+        tone, brow, lips = np.array([0.80, 0.60, 0.49]), np.array([0.27, 0.18, 0.13]), 1.0
+    else:
+        tone = np.array([0.80, 0.60, 0.49]) * rng.uniform(0.75, 1.12) + rng.uniform(-0.04, 0.04, 3)
+        brow = np.array([0.27, 0.18, 0.13]) * rng.uniform(0.5, 1.6)
+        lips = rng.uniform(0.85, 1.1)
+    return _Palette(lm, cheeks, waves, phases, amps, spots, spot_r, spot_dark, cKDTree(spots),
+                    np.clip(tone, 0.3, 0.95), np.clip(brow, 0.05, 0.6), float(lips))
 
 
-def ict_colour(data: IctData, points: np.ndarray) -> np.ndarray:
+def ict_colour(data: IctData, points: np.ndarray, *, variant: int | None = None) -> np.ndarray:
     """Procedural albedo at points on (or within a fraction of a mm of) the neutral ICT face.
 
     Skin tone with smooth low-frequency variation and fine pores, redder cheeks and nose
@@ -692,15 +709,18 @@ def ict_colour(data: IctData, points: np.ndarray) -> np.ndarray:
     data : IctData
     points : (p, 3) float64
         Points on the neutral mesh, mm.
+    variant : int, optional
+        A person's own skin (:func:`make_ict_scan` ``texture_seed``): other tone, tone
+        waves, pores and spots, darker or lighter brows and lips; None = the fixed albedo.
 
     Returns
     -------
     (p, 3) float32 RGB in [0, 1]
     """
     q = np.asarray(points, dtype=np.float64)
-    pal = _palette(data)
+    pal = _palette(data, None if variant is None else int(variant))
     lm = pal.lm
-    col = np.tile(np.array([0.80, 0.60, 0.49]), (len(q), 1))
+    col = np.tile(pal.tone, (len(q), 1))
     wave = pal.amps * np.sin(q @ pal.waves.T + pal.phases)
     col *= (1.0 + wave.sum(1))[:, None]
     col[:, 0] += 0.8 * wave[:, 1] - 0.5 * wave[:, 2]  # the tone drifts redder / yellower too
@@ -727,7 +747,7 @@ def ict_colour(data: IctData, points: np.ndarray) -> np.ndarray:
         d, t = _polyline_distance(q[sel], line)
         hw = 3.8 - 1.8 * t
         w = 0.85 * _sigmoid((hw - d) / 0.45)[:, None]
-        col[sel] = (1 - w) * col[sel] + w * np.array([0.27, 0.18, 0.13])
+        col[sel] = (1 - w) * col[sel] + w * pal.brow
     # lips: inside the outer contour in the frontal plane, in front of the teeth
     front = q[:, 2] > lm[48:68, 2].min() - 12.0
     for poly, rgb, soft in ((lm[48:60], (0.72, 0.37, 0.39), 0.6), (lm[60:68], (0.58, 0.27, 0.30), 0.4)):
@@ -736,7 +756,7 @@ def ict_colour(data: IctData, points: np.ndarray) -> np.ndarray:
         d, _ = _polyline_distance(xy, poly[:, :2], closed=True)
         sd = np.where(_in_polygon(xy, poly[:, :2]), d, -d)
         w = _sigmoid(sd / soft)[:, None]
-        col[sel] = (1 - w) * col[sel] + w * np.array(rgb)
+        col[sel] = (1 - w) * col[sel] + w * np.clip(pal.lips * np.array(rgb), 0.0, 1.0)
     # spots
     d, j = pal.spot_tree.query(q, k=3, distance_upper_bound=2.0)
     shade = np.ones(len(q))
@@ -816,7 +836,8 @@ def _atlas_uv(flat: np.ndarray, rng, size: int) -> np.ndarray:
     return uv + (1.0 - 2 * pad - (hi - lo) * s) / 2  # centred
 
 
-def _paint(data: IctData, uv: np.ndarray, faces: np.ndarray, neutral: np.ndarray, size: int) -> np.ndarray:
+def _paint(data: IctData, uv: np.ndarray, faces: np.ndarray, neutral: np.ndarray, size: int,
+           variant: int | None = None) -> np.ndarray:
     """(size, size, 3) float32 atlas: the albedo of the neutral point under each texel, with
     the nearest painted texel's colour outside the chart (a gutter for bilinear lookups)."""
     from scipy import ndimage
@@ -824,7 +845,7 @@ def _paint(data: IctData, uv: np.ndarray, faces: np.ndarray, neutral: np.ndarray
     xy = np.stack([uv[:, 0] * size - 0.5, (1.0 - uv[:, 1]) * size - 0.5], 1)
     pts, mask = _rasterise(xy, faces, neutral, (size, size))
     img = np.zeros((size, size, 3), np.float32)
-    img[mask] = ict_colour(data, pts[mask])
+    img[mask] = ict_colour(data, pts[mask], variant=variant)
     _, (ri, ci) = ndimage.distance_transform_edt(~mask, return_indices=True)
     return img[ri, ci]
 
@@ -911,7 +932,8 @@ def _phong(bary: np.ndarray, corners: np.ndarray, S: np.ndarray, N: np.ndarray, 
 def make_ict_scan(data: IctData, *, identity=None, expression=None, n_vertices: int = 15000,
                   noise_mm: float = 0.0, landmark_noise_mm: float = 0.0, pose="random", seed=None,
                   rings: int | None = None, fill_holes: bool = True, n_holes: int = 0,
-                  texture_size: int = 1024, name: str = "ict") -> tuple[TexturedMesh, IctTruth]:
+                  texture_size: int = 1024, texture_seed: int | None = None, landmark_snap: bool = False,
+                  name: str = "ict") -> tuple[TexturedMesh, IctTruth]:
     """A textured, landmarked "scan" of an ICT-FaceKit sample, freshly remeshed.
 
     Parameters
@@ -927,8 +949,12 @@ def make_ict_scan(data: IctData, *, identity=None, expression=None, n_vertices: 
         Standard deviation of Gaussian displacement along the vertex normals.
     landmark_noise_mm : float
         Standard deviation of an in-surface displacement of each landmark (a landmark
-        detector's error), per tangent axis; without it the landmarks are exactly the scan
-        vertices sampled at the ICT ``landmarks68`` vertices.
+        detector's error), per tangent axis (the RMS length of the displacement is
+        ``sqrt(2)`` times this); without it the landmarks are exactly the scan vertices
+        sampled at the ICT ``landmarks68`` vertices.
+    landmark_snap : bool
+        Move the displaced landmarks onto the scan surface (their closest points), as a
+        detector's landmarks picked on the mesh are.
     pose : None, "random" or (rotation (3, 3), translation (3,))
         ``scan = R @ model + t``; "random": up to ±30° yaw, ±15° pitch and roll, up to 100 mm
         shift (:func:`mmbuild.synth.random_pose`).
@@ -945,6 +971,9 @@ def make_ict_scan(data: IctData, *, identity=None, expression=None, n_vertices: 
         Holes of 2.5-6 mm radius punched at random away from the landmarks.
     texture_size : int
         Side of the square texture atlas.
+    texture_seed : int, optional
+        Paint the person's own skin (:func:`ict_colour` ``variant``): scans of different
+        people then share no skin detail; None = the one fixed albedo.
     name : str
 
     Returns
@@ -996,9 +1025,13 @@ def make_ict_scan(data: IctData, *, identity=None, expression=None, n_vertices: 
         t2 = np.cross(nl, t1)
         g = s_noise.normal(0.0, landmark_noise_mm, (len(lm), 2))
         lm += g[:, :1] * t1 + g[:, 1:] * t2
+        if landmark_snap:
+            from mmbuild.mesh import closest_points
+
+            lm = closest_points(X, faces, lm)[0]
     R, t = resolve_pose(pose, s_pose)
     uv = _atlas_uv(flat, s_atlas, int(texture_size))
-    texture = _paint(data, uv, faces, neutral, int(texture_size))
+    texture = _paint(data, uv, faces, neutral, int(texture_size), texture_seed)
     mesh = TexturedMesh(vertices=X @ R.T + t, faces=faces, uv=uv, faces_uv=faces.copy(), texture=texture,
                         landmarks=lm @ R.T + t, name=name, source="<ict-facekit>")
     truth = IctTruth(crop.corners[lface], bary, neutral, ~crop.is_fill[lface], a, b, R, t)

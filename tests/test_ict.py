@@ -109,6 +109,46 @@ def test_texture_colour_is_a_function_of_the_anatomical_point(data):
     assert ca.std(axis=0).min() > 0.03
 
 
+def test_per_person_skin_shares_the_anatomy_not_the_detail(data):
+    """``texture_seed`` paints each person's own skin: brows, lips and eyes stay on the same
+    anatomy, the fine detail (pores, spots) of two people does not correlate."""
+    from scipy import ndimage
+
+    F = data.triangles[data.face_triangles]
+    P = data.neutral
+    # points on a cheek patch, on a fine 0.25 mm grid along the surface (x, y)
+    c = (P[data.landmarks68[2]] + P[data.landmarks68[31]]) / 2
+    g = np.stack(np.meshgrid(np.arange(-8, 8, 0.25), np.arange(-8, 8, 0.25)), -1).reshape(-1, 2)
+    from mmbuild.mesh import closest_points
+
+    pts = closest_points(P, F, np.column_stack([c[0] + g[:, 0], c[1] + g[:, 1], np.full(len(g), c[2] + 5.0)]))[0]
+
+    def detail(variant):
+        lum = ict.ict_colour(data, pts, variant=variant).mean(1).reshape(64, 64)
+        return (lum - ndimage.gaussian_filter(lum, 6)).ravel()
+
+    a, a2, b = detail(1), detail(1), detail(2)
+    assert np.allclose(a, a2)  # deterministic
+    assert abs(np.corrcoef(a, b)[0, 1]) < 0.3  # other people's skin detail does not match
+    assert np.corrcoef(detail(None), detail(None))[0, 1] > 0.999
+    lm = data.neutral[data.landmarks68]
+    for v in (1, 2, 3):
+        col = ict.ict_colour(data, lm, variant=v)
+        assert col[19].mean() < 0.75 * col[1].mean()  # brows darker than the cheek
+
+
+def test_landmark_noise_snapped_onto_the_surface(data):
+    from mmbuild.mesh import closest_points
+
+    clean, _ = ict.make_ict_scan(data, seed=11, n_vertices=8000, texture_size=64, pose=None)
+    m, _ = ict.make_ict_scan(data, seed=11, n_vertices=8000, texture_size=64, pose=None,
+                             landmark_noise_mm=2.0 / np.sqrt(2), landmark_snap=True)
+    on = closest_points(m.vertices, m.faces, m.landmarks)[0]
+    assert np.abs(on - m.landmarks).max() < 1e-6  # on the scan
+    off = np.linalg.norm(m.landmarks - clean.landmarks, axis=1)
+    assert 1.4 < np.sqrt((off ** 2).mean()) < 2.6  # 2 mm RMS
+
+
 # ---------------------------------------------------------------------------------------
 # the build
 # ---------------------------------------------------------------------------------------
