@@ -20,17 +20,23 @@ from __future__ import annotations
 
 import logging
 from dataclasses import dataclass
+from functools import lru_cache
 
 import numpy as np
+from scipy.spatial import cKDTree
 
 from mmbuild.fmaps import descriptor_coefficients, groupwise_maps, p2p_from_fmap, pairwise_map, zoomout
 from mmbuild.functions import candidate_functions
 from mmbuild.laplacian import Eigenbasis, cached_eigenbasis
 from mmbuild.mesh import InputError, TexturedMesh, closest_points
 
-__all__ = ["Spectrum", "spectrum", "LandmarkTransfer", "transfer_landmarks"]
+__all__ = ["Spectrum", "spectrum", "lifted_evecs", "LandmarkTransfer", "transfer_landmarks", "shipped_reference",
+           "SHIPPED_REFERENCE_NAME"]
 
 log = logging.getLogger(__name__)
+
+#: Bumped when the transferred landmarks change for the same inputs (build caches key on it).
+CORRESPOND_VERSION = 2
 
 #: Every n-th HKS time and WKS energy used by the maps (see ``transfer_landmarks``).
 SPECTRAL_EVERY = (3, 10)
@@ -38,6 +44,52 @@ SPECTRAL_EVERY = (3, 10)
 #: Pull of the groupwise maps towards the orientation-aware pairwise maps (see
 #: :func:`mmbuild.fmaps.groupwise_maps` ``maps_prior``).
 GROUP_MAPS_WEIGHT = 0.01
+
+#: Eigenfunctions of the reference's displacement in the stages of the extrinsic registration
+#: (:func:`mmbuild.register.register_to_scan`). Measured on 5 hard ICT scans (landmark error
+#: before the build): up to 32 / 60: 3.88 / 3.59 mm from true correspondences.
+REGISTER_SCHEDULE = (3, 6, 10, 16, 24, 32, 45, 60)
+
+#: Millimetres per standard deviation of appearance in the registration's closest points:
+#: measured (5 hard ICT scans, from the maps) 1.5 / 3 / 6 mm: 4.99 / 3.88 / 3.22 mm landmark error.
+COLOR_WEIGHT = 6.0
+
+#: Vertices of the shipped reference face (:func:`shipped_reference`).
+SHIPPED_REFERENCE_VERTICES = 8000
+
+#: Vertex count of the decimated copies the spectral work runs on (see ``spectrum``).
+DECIMATE_TO = 8000
+
+
+#: Name (and ``source``) of the landmarked reference face that comes with the package.
+SHIPPED_REFERENCE_NAME = "mmbuild-mean-face"
+
+
+@lru_cache(maxsize=1)
+def _shipped_reference() -> TexturedMesh:
+    from mmbuild.synth import make_face
+
+    face = make_face(n_vertices=SHIPPED_REFERENCE_VERTICES, seed=20261218, texture_size=512,
+                     name=SHIPPED_REFERENCE_NAME)
+    return face.mesh.replace(source=f"<{SHIPPED_REFERENCE_NAME}: synthetic mean face, mmbuild.synth>")
+
+
+def shipped_reference() -> TexturedMesh:
+    """The landmarked reference face that comes with the package.
+
+    The built-in synthetic mean face (:func:`mmbuild.synth.make_face` with no identity or
+    expression, unposed: y up, facing +z, millimetres), remeshed to about
+    ``SHIPPED_REFERENCE_VERTICES`` vertices, textured, with its 68 iBUG landmarks; generated
+    deterministically on first use (about a second) and kept for the process. Used by a
+    build in which no scan has landmarks.
+
+    Returns
+    -------
+    TexturedMesh
+        ``name`` is :data:`SHIPPED_REFERENCE_NAME`; a fresh copy each call (arrays shared,
+        never to be modified).
+    """
+    return _shipped_reference().replace()
 
 
 @dataclass(frozen=True, eq=False)
@@ -51,14 +103,22 @@ class Spectrum:
         Candidate functions (columns normalised), landmark functions excluded.
     names : list of str
         Column names of ``F``.
+    mesh : TexturedMesh or None
+        The mesh the basis and functions live on: a decimated copy of the scan
+        (:func:`mmbuild.register.decimate`), or ``None`` for the scan itself.
+    labels : (n,) int64 or None
+        With ``mesh``: the vertex of the copy each scan vertex was merged into (-1: none).
     """
 
     basis: Eigenbasis
     F: np.ndarray
     names: list
+    mesh: TexturedMesh | None = None
+    labels: np.ndarray | None = None
 
 
-def spectrum(mesh: TexturedMesh, *, k: int = 60, cache_dir=None, use_texture: bool = True) -> Spectrum:
+def spectrum(mesh: TexturedMesh, *, k: int = 60, cache_dir=None, use_texture: bool = True,
+             decimate_to: int | None = DECIMATE_TO) -> Spectrum:
     """Basis and candidate functions of a scan (landmarks are not used, so a landmarked
     reference and unlandmarked scans get the same functions).
 
@@ -70,14 +130,60 @@ def spectrum(mesh: TexturedMesh, *, k: int = 60, cache_dir=None, use_texture: bo
     cache_dir : path-like, optional
         Eigenbasis cache (see :func:`mmbuild.laplacian.cached_eigenbasis`).
     use_texture : bool
+    decimate_to : int or None
+        Meshes with more than 1.25 times this many vertices are decimated to about this
+        many first (:func:`mmbuild.register.decimate`); the spectral work then costs the
+        same whatever the scan's density, and :func:`transfer_landmarks` refines the
+        landmarks on the full scan. ``None``: never.
 
     Returns
     -------
     Spectrum
     """
-    basis = cached_eigenbasis(mesh.vertices, mesh.faces, k=k, cache_dir=cache_dir)
-    names, F = candidate_functions(mesh.replace(landmarks=None), basis, use_texture=use_texture)
-    return Spectrum(basis=basis, F=F, names=list(names))
+    work = labels = None
+    if decimate_to is not None and mesh.n_vertices > 1.25 * decimate_to:
+        from mmbuild.register import decimate
+
+        dec = decimate(mesh, decimate_to)
+        work, labels = dec.mesh, dec.labels
+    m = mesh if work is None else work
+    basis = cached_eigenbasis(m.vertices, m.faces, k=k, cache_dir=cache_dir)
+    names, F = candidate_functions(m.replace(landmarks=None), basis, use_texture=use_texture)
+    return Spectrum(basis=basis, F=F, names=list(names), mesh=work, labels=labels)
+
+
+def lifted_evecs(mesh: TexturedMesh, *, k: int = 60, cache_dir=None,
+                 decimate_to: int | None = DECIMATE_TO) -> np.ndarray:
+    """The Laplace–Beltrami eigenvectors that :func:`spectrum` uses for ``mesh``, one row per
+    vertex of ``mesh`` itself: on a decimated copy, each vertex takes the row of the copy's
+    vertex it was merged into. Functional maps from :func:`transfer_landmarks` (``C_rs``) act
+    on these.
+
+    Parameters
+    ----------
+    mesh : TexturedMesh
+    k : int
+    cache_dir : path-like, optional
+    decimate_to : int or None
+        As in :func:`spectrum`.
+
+    Returns
+    -------
+    (n, k) float64
+    """
+    if decimate_to is None or mesh.n_vertices <= 1.25 * decimate_to:
+        return cached_eigenbasis(mesh.vertices, mesh.faces, k=k, cache_dir=cache_dir).evecs
+    from mmbuild.register import decimate
+
+    dec = decimate(mesh, decimate_to)
+    e = cached_eigenbasis(dec.mesh.vertices, dec.mesh.faces, k=k, cache_dir=cache_dir).evecs
+    return e[np.where(dec.labels < 0, 0, dec.labels)]
+
+
+def _colors(mesh: TexturedMesh):
+    from mmbuild.functions import vertex_texture
+
+    return vertex_texture(mesh) if (mesh.has_texture or mesh.vertex_colors is not None) else None
 
 
 def _spectral_kept(name: str, every: tuple) -> bool:
@@ -104,9 +210,10 @@ class LandmarkTransfer:
         Positions on the scan's surface (scan frame): each reference landmark's
         barycentric coordinates applied to the matches of its triangle's corners.
     vertex_ids : (L,) int64
-        The scan vertex matched to the reference vertex nearest each landmark.
+        The scan vertex nearest each transferred landmark.
     C_rs : (k, k) float64
-        Functional map: functions on the scan -> functions on the reference.
+        Functional map: functions on the scan -> functions on the reference (in the bases
+        of the meshes the spectral work ran on: ``Spectrum.mesh`` where decimated).
     p2p_rs : (n_r,) int64
         ``p2p_rs[i]`` = scan vertex matched to reference vertex ``i``.
     """
@@ -120,7 +227,7 @@ class LandmarkTransfer:
 def transfer_landmarks(reference: TexturedMesh, scans: list, *, k: int = 30, k_basis: int = 60,
                        mode: str = "pairwise", orthonormal: bool = False, refine: bool | None = None,
                        zoom_step: int = 5, zoom_samples: int | None = 10000, spectral_every=SPECTRAL_EVERY,
-                       cache_dir=None, spectra: list | None = None) -> list:
+                       extrinsic: bool = True, cache_dir=None, spectra: list | None = None) -> list:
     """Carry the reference's landmarks to scans without landmarks.
 
     Parameters
@@ -137,7 +244,9 @@ def transfer_landmarks(reference: TexturedMesh, scans: list, *, k: int = 30, k_b
     orthonormal : bool
         Groupwise maps on the product of orthogonal groups (section 3.2).
     refine : bool, optional
-        ZoomOut refinement of each map (default: on). Measured on synthetic faces:
+        ZoomOut refinement of each map (default: on without ``extrinsic``, off with it: on
+        6 hard ICT scans the registration from the raw maps gave 3.07 mm landmark error,
+        from ZoomOut-refined maps 3.24 mm, at 1.3x the time). Measured on synthetic faces:
         pairwise landmark error 3.1 -> 2.6 mm at 3-5x the cost, groupwise 8.4 -> 3.1 mm
         (their raw maps are less accurate); in a build with one landmarked reference
         and 10 functional-map scans it lowers the model's error from 0.98 to 0.92 mm.
@@ -151,9 +260,12 @@ def transfer_landmarks(reference: TexturedMesh, scans: list, *, k: int = 30, k_b
         100 WKS columns, smooth in time / energy and nearly redundant, otherwise outnumber
         the face-specific functions 130 to 15: measured landmark error with all / every
         (3, 10): ICT-FaceKit 5.38 / 4.89 mm, synthetic faces 2.51 / 2.54 mm.
+    extrinsic : bool
+        Refine the landmarks by registering the reference onto each scan, started from the
+        point map (:func:`mmbuild.register.register_to_scan`; default on).
     cache_dir : path-like, optional
     spectra : list of Spectrum, optional
-        Precomputed, ``[reference] + scans`` in order.
+        Precomputed (:func:`spectrum`), ``[reference] + scans`` in order.
 
     Returns
     -------
@@ -167,22 +279,26 @@ def transfer_landmarks(reference: TexturedMesh, scans: list, *, k: int = 30, k_b
     if orthonormal and mode != "groupwise":
         raise InputError("orthonormal", "applies to groupwise maps (use mode='groupwise')")
     if refine is None:
-        refine = True
-    meshes = [reference] + list(scans)
+        refine = not extrinsic
+    full = [reference] + list(scans)
     if spectra is None:
-        spectra = [spectrum(m, k=k_basis, cache_dir=cache_dir) for m in meshes]
+        spectra = [spectrum(m, k=k_basis, cache_dir=cache_dir) for m in full]
+    if len(spectra) != len(full):
+        raise InputError("spectra", f"needs one Spectrum per mesh ({len(full)}), got {len(spectra)}")
+    meshes = [m if sp_.mesh is None else sp_.mesh for m, sp_ in zip(full, spectra)]
     names, Fs = _common(spectra, spectral_every)
     log.info("functional maps on %d common functions", len(names))
     # each reference landmark as a point on a reference triangle: carried to the scan by
     # the barycentric mean of its corners' matches (no snapping to the nearest vertex on
     # either mesh), projected back onto the scan's surface
-    _, lm_face, lm_bary = closest_points(reference.vertices, reference.faces, reference.landmarks)
-    lm_corners = reference.faces[lm_face]
+    ref_w = meshes[0]
+    _, lm_face, lm_bary = closest_points(ref_w.vertices, ref_w.faces, reference.landmarks)
+    lm_corners = ref_w.faces[lm_face]
     lm_ref = lm_corners[np.arange(len(lm_face)), np.argmax(lm_bary, axis=1)]
     B = [s.basis for s in spectra]
 
     pairwise = [pairwise_map(B[j].evals, B[j].evecs, B[j].mass, Fs[j], B[0].evals, B[0].evecs, B[0].mass,
-                             Fs[0], k=k, faces_1=meshes[j].faces, faces_2=reference.faces)
+                             Fs[0], k=k, faces_1=meshes[j].faces, faces_2=ref_w.faces)
                 for j in range(1, len(meshes))]
     if mode == "groupwise":
         # The groupwise objective has no orientation term, and face descriptors are
@@ -193,7 +309,7 @@ def transfer_landmarks(reference: TexturedMesh, scans: list, *, k: int = 30, k_b
         # wrong side; with it 2.6 mm, none).
         from mmbuild.placement import place
 
-        x_ref = place(reference).apply(reference.vertices)[:, 0]
+        x_ref = place(reference).apply(ref_w.vertices)[:, 0]
         x_ref = (x_ref - x_ref.mean()) / (x_ref.std() or 1.0)
         a_ref = B[0].project(x_ref)[:k]
         lateral = [x_ref] + [B[j].evecs[:, :k] @ (pairwise[j - 1].T @ a_ref) for j in range(1, len(meshes))]
@@ -205,6 +321,7 @@ def transfer_landmarks(reference: TexturedMesh, scans: list, *, k: int = 30, k_b
         C_list = [maps.C(0, j) for j in range(1, len(meshes))]
     else:
         C_list = pairwise
+    ref_colors = ref_w.vertex_colors if spectra[0].mesh is not None else _colors(reference)
     out = []
     for j, C in enumerate(C_list, start=1):
         if refine:
@@ -212,15 +329,40 @@ def transfer_landmarks(reference: TexturedMesh, scans: list, *, k: int = 30, k_b
             r = zoomout(C, B[j].evecs, B[0].evecs, B[0].mass, step=zoom_step,
                         k_final=min(k_basis, B[j].evecs.shape[1], B[0].evecs.shape[1]),
                         n_samples=zoom_samples if big else None, faces_1=meshes[j].faces,
-                        faces_2=meshes[0].faces)
+                        faces_2=ref_w.faces)
             C, p2p = r.C_21, r.p2p_21
         else:
             p2p = p2p_from_fmap(C, B[j].evecs[:, :C.shape[1]], B[0].evecs[:, :C.shape[0]],
-                                faces_1=meshes[j].faces, faces_2=meshes[0].faces)
-        ids = np.asarray(p2p[lm_ref], dtype=np.int64)
+                                faces_1=meshes[j].faces, faces_2=ref_w.faces)
+        p2p = np.asarray(p2p, dtype=np.int64)
         v = meshes[j].vertices
-        mean = np.einsum("lc,lcd->ld", lm_bary, v[p2p[lm_corners]])
-        on_surface = closest_points(v, meshes[j].faces, mean)[0]
-        out.append(LandmarkTransfer(landmarks=on_surface, vertex_ids=ids, C_rs=C,
-                                    p2p_rs=np.asarray(p2p, dtype=np.int64)))
+        scan = full[j]
+        if extrinsic:
+            from mmbuild.register import register_to_scan
+
+            reg = register_to_scan(ref_w.vertices, ref_w.faces, B[0].evecs, lm_face, lm_bary,
+                                   scan.vertices, scan.faces, v[p2p], ref_colors=ref_colors,
+                                   scan_colors=_colors(scan), color_weight=COLOR_WEIGHT,
+                                   schedule=[q for q in REGISTER_SCHEDULE if q <= B[0].evecs.shape[1]])
+            log.debug("%s: registered, rms %.2f mm, %.0f %% kept", scan.name, reg.rms, 100 * reg.kept)
+            on_surface, moved = reg.landmarks, reg.vertices
+            sR = reg.scale * reg.rotation
+        else:
+            mean = np.einsum("lc,lcd->ld", lm_bary, v[p2p[lm_corners]])
+            on_surface = closest_points(scan.vertices, scan.faces, mean)[0]
+            moved, sR = v[p2p], None
+        # the dense point map between the full meshes: each full reference vertex goes where
+        # its decimated vertex went (plus its offset, turned with the registration), then to
+        # the nearest scan vertex
+        if spectra[0].labels is None and spectra[j].mesh is None and not extrinsic:
+            p2p_full = p2p
+        else:
+            lab = np.arange(reference.n_vertices) if spectra[0].labels is None else spectra[0].labels
+            lab = np.where(lab < 0, 0, lab)
+            pos = moved[lab]
+            if sR is not None:
+                pos = pos + (reference.vertices - ref_w.vertices[lab]) @ sR.T
+            p2p_full = cKDTree(scan.vertices).query(pos)[1].astype(np.int64)
+        ids = cKDTree(scan.vertices).query(on_surface)[1].astype(np.int64)
+        out.append(LandmarkTransfer(landmarks=on_surface, vertex_ids=ids, C_rs=C, p2p_rs=p2p_full))
     return out

@@ -1016,7 +1016,7 @@ def _groupwise(lam, A, S, alpha, reference, orthonormal, init, prior, max_iter, 
 #: (blocked matrix products): at 2k x 3k vertices in 30-60 dimensions that took 0.03-0.05 s
 #: against 0.03-0.17 s for sklearn's KD-tree, whose pruning weakens with the dimension;
 #: at 10k x 12k the KD-tree was already 3x faster, and at 50k x 50k ~0.9 s (30-D).
-_BRUTE_PAIRS = 2e7
+_BRUTE_PAIRS = 1.2e8
 
 #: Above this many (point, query) pairs, and when both meshes' faces are given, nearest
 #: neighbours are found by the mesh-guided search (:func:`_graph_nn`).  On two 50k-vertex

@@ -165,13 +165,21 @@ class BuildConfig:
         Landmarks each scan must have (68 iBUG points).
     correspond : {"pairwise", "groupwise", "off"}
         Scans without landmarks get the first landmarked scan's landmarks through
-        functional maps (:mod:`mmbuild.correspond`); ``"off"``: they fail instead.
+        functional maps (:mod:`mmbuild.correspond`); ``"off"``: they fail instead. When no
+        scan has landmarks, the reference face shipped with the package is used
+        (:func:`mmbuild.correspond.shipped_reference`, logged).
     correspond_k : int
         Functional map size.
     correspond_orthonormal : bool
         Orthonormal groupwise maps.
     correspond_refine : bool
-        ZoomOut refinement of the maps.
+        ZoomOut refinement of the maps; applies without ``correspond_extrinsic`` only (the
+        registration starts from the raw maps: on hard ICT-FaceKit scans ZoomOut before it
+        gave 3.24 against 3.07 mm landmark error, at 1.3x the time).
+    correspond_extrinsic : bool
+        Refine the transferred landmarks by registering the reference onto each scan
+        (:func:`mmbuild.register.register_to_scan`): on hard ICT-FaceKit scans 5.5 -> 3.1 mm
+        landmark error before alignment.
     units : {"mm", "auto"}
         ``"mm"``: every scan must be in millimetres (a scan whose landmarks are ~1000×
         too small is recorded in ``failed.json`` as "looks like metres"); ``"auto"``:
@@ -217,6 +225,7 @@ class BuildConfig:
     correspond_k: int = 30
     correspond_orthonormal: bool = False
     correspond_refine: bool = True
+    correspond_extrinsic: bool = True
     units: str = "mm"
     allow_outside_paths: bool = False
 
@@ -293,6 +302,7 @@ _RULES = {
     "correspond_k": ("int", 4, 500),
     "correspond_orthonormal": ("bool",),
     "correspond_refine": ("bool",),
+    "correspond_extrinsic": ("bool",),
     "units": ("choice", ("mm", "auto")),
     "allow_outside_paths": ("bool",),
 }
@@ -863,9 +873,11 @@ def _correspond_stage(scans, names, out: Path, cfg: BuildConfig, bar, failed: li
     need = [i for i in marked if not marked[i]]
     if not need or cfg.correspond == "off":
         return {}, bad
-    from mmbuild.correspond import SPECTRAL_EVERY, spectrum, transfer_landmarks
+    from mmbuild.correspond import (CORRESPOND_VERSION, SHIPPED_REFERENCE_NAME, SPECTRAL_EVERY, shipped_reference,
+                                    spectrum, transfer_landmarks)
 
-    # the reference: the first landmarked scan that loads and passes the checks
+    # the reference: the first landmarked scan that loads and passes the checks; with no
+    # landmarked scan at all, the reference face shipped with the package
     ref_mesh, r = None, None
     for i in (i for i in marked if marked[i]):
         try:
@@ -875,12 +887,19 @@ def _correspond_stage(scans, names, out: Path, cfg: BuildConfig, bar, failed: li
             _fault(failed, scans[i], "correspond", exc, names[i])
             bad.add(i)
     if ref_mesh is None:
-        log.error("no usable landmarked scan: functional maps need one landmarked reference; "
-                  "the %d scan(s) without landmarks are skipped", len(need))
-        return {}, bad
-    ckey = {"ref": _source_key(scans[r]), "mode": cfg.correspond, "k": cfg.correspond_k,
-            "ortho": cfg.correspond_orthonormal, "refine": cfg.correspond_refine, "v": _CACHE_VERSION,
-            "landmarks": "barycentric", "spectral_every": list(SPECTRAL_EVERY)}
+        if any(marked.values()):
+            log.error("no usable landmarked scan: functional maps need one landmarked reference; "
+                      "the %d scan(s) without landmarks are skipped", len(need))
+            return {}, bad
+        ref_mesh = shipped_reference()
+        log.info("no scan has landmarks: functional maps from the shipped reference %s (%s, %d vertices)",
+                 SHIPPED_REFERENCE_NAME, ref_mesh.source, ref_mesh.n_vertices)
+    ref_name = names[r] if r is not None else SHIPPED_REFERENCE_NAME
+    refine = cfg.correspond_refine and not cfg.correspond_extrinsic
+    ckey = {"ref": _source_key(scans[r]) if r is not None else ref_mesh.source, "mode": cfg.correspond,
+            "k": cfg.correspond_k, "ortho": cfg.correspond_orthonormal, "refine": refine, "v": _CACHE_VERSION,
+            "landmarks": "barycentric", "spectral_every": list(SPECTRAL_EVERY),
+            "extrinsic": cfg.correspond_extrinsic, "cv": CORRESPOND_VERSION}
     result, todo = {}, []
     for i in need:
         f = out / "cache" / "correspond" / f"{names[i]}.landmarks.npy"
@@ -913,14 +932,14 @@ def _correspond_stage(scans, names, out: Path, cfg: BuildConfig, bar, failed: li
         return result, bad
     if cfg.correspond == "groupwise":
         transfers = transfer_landmarks(ref_mesh, meshes, k=cfg.correspond_k, mode="groupwise",
-                                       orthonormal=cfg.correspond_orthonormal, refine=cfg.correspond_refine,
-                                       spectra=[ref_spec] + specs)
+                                       orthonormal=cfg.correspond_orthonormal, refine=refine,
+                                       extrinsic=cfg.correspond_extrinsic, spectra=[ref_spec] + specs)
     else:
         transfers, done = [], []
         for (i, *rest), m, sp in bar(list(zip(ok, meshes, specs)), desc="correspond: maps"):
             try:
-                transfers += transfer_landmarks(ref_mesh, [m], k=cfg.correspond_k, refine=cfg.correspond_refine,
-                                                spectra=[ref_spec, sp])
+                transfers += transfer_landmarks(ref_mesh, [m], k=cfg.correspond_k, refine=refine,
+                                                extrinsic=cfg.correspond_extrinsic, spectra=[ref_spec, sp])
                 done.append((i, *rest))
             except SCAN_FAULTS as exc:
                 _fault(failed, scans[i], "correspond", exc, names[i])
@@ -932,7 +951,7 @@ def _correspond_stage(scans, names, out: Path, cfg: BuildConfig, bar, failed: li
         save_npy(f.with_name(f"{names[i]}.C_rs.npy"), tr.C_rs)
         save_text(kf, key)
         result[names[i]] = tr.landmarks
-    log.info("functional-map landmarks for %d scan(s) from reference %s", len(ok), names[r])
+    log.info("functional-map landmarks for %d scan(s) from reference %s", len(ok), ref_name)
     return result, bad
 
 
@@ -947,7 +966,7 @@ def _feature_control_points(scans, idx, good, trusted, lm_px, ref_lm, transferre
         Keyed by position in ``good``.
     """
     from mmbuild.align import feature_control_points
-    from mmbuild.laplacian import cached_eigenbasis
+    from mmbuild.correspond import lifted_evecs
     from mmbuild.matches import reliable_matches, three_cycle_filter
     from mmbuild.rasterise import UVRasteriser
 
@@ -960,7 +979,7 @@ def _feature_control_points(scans, idx, good, trusted, lm_px, ref_lm, transferre
         mesh = _landmarked_scan(scans[idx[j]], cfg, transferred.get(good[j]))
         images = unwrap_scan(mesh.replace(name=good[j]), projection=cfg.projection, size=size, layout=layout,
                              rasteriser=rast)
-        return mesh.replace(name=good[j]), images, cached_eigenbasis(mesh.vertices, mesh.faces, cache_dir=cache_dir)
+        return mesh.replace(name=good[j]), images, lifted_evecs(mesh, cache_dir=cache_dir)
 
     def c_rs(j):
         return np.load(out / "cache" / "correspond" / f"{good[j]}.C_rs.npy", allow_pickle=False)

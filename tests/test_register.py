@@ -1,0 +1,67 @@
+"""Decimated copies for the spectral work, and the extrinsic registration of the reference."""
+
+import numpy as np
+import pytest
+
+from mmbuild import synth
+from mmbuild.laplacian import eigenbasis
+from mmbuild.mesh import InputError, closest_points
+from mmbuild.register import decimate, register_to_scan, similarity_fit
+
+
+@pytest.fixture(scope="module")
+def two_faces():
+    ident = np.random.default_rng(2).standard_normal(6) * 0.5
+    ref = synth.make_face(identity=ident, n_vertices=4000, seed=1, texture_size=256).mesh
+    scan = synth.make_face(identity=ident, n_vertices=12000, seed=2, texture_size=256).mesh
+    return ref, scan
+
+
+def test_decimate_keeps_the_surface_and_labels_every_vertex(two_faces):
+    _, scan = two_faces
+    dec = decimate(scan, 3000)
+    m = dec.mesh
+    assert 0.8 * 3000 <= m.n_vertices <= 1.2 * 3000
+    assert m.faces.min() >= 0 and m.faces.max() < m.n_vertices
+    assert dec.labels.shape == (scan.n_vertices,) and dec.labels.max() < m.n_vertices
+    assert m.vertex_colors is not None and m.vertex_colors.shape == (m.n_vertices, 3)
+    assert m.landmarks is None and scan.landmarks is not None  # input untouched
+    # every kept original vertex lies near the vertex it was merged into
+    ok = dec.labels >= 0
+    assert ok.mean() > 0.99
+    d = np.linalg.norm(scan.vertices[ok] - m.vertices[dec.labels[ok]], axis=1)
+    assert np.percentile(d, 99) < 4.0
+    with pytest.raises(InputError, match="n_target"):
+        decimate(scan, 10)
+
+
+def test_similarity_fit_recovers_a_transform():
+    rng = np.random.default_rng(0)
+    X = rng.standard_normal((50, 3))
+    R = synth._rotation(*np.deg2rad([20.0, -10.0, 5.0]))
+    Y = 1.3 * X @ R.T + [1.0, 2.0, 3.0]
+    R2, s, t = similarity_fit(X, Y)
+    assert np.allclose(R2, R) and np.isclose(s, 1.3) and np.allclose(t, [1, 2, 3])
+    _, s1, _ = similarity_fit(X, Y, scale=False)
+    assert s1 == 1.0
+
+
+def test_registration_recovers_the_landmarks_of_a_moved_remesh(two_faces):
+    """The same face remeshed and moved by 15° and 30 mm; the registration starts from a point
+    map that is 8 mm and 6° off and carries the landmarks to about a millimetre."""
+    ref, scan = two_faces
+    R = synth._rotation(*np.deg2rad([15.0, 5.0, -5.0]))
+    t = np.array([10.0, -30.0, 12.0])
+    moved = scan.transformed(R, t)
+    basis = eigenbasis(ref.vertices, ref.faces, k=30)
+    _, lm_face, lm_bary = closest_points(ref.vertices, ref.faces, ref.landmarks)
+    off = synth._rotation(*np.deg2rad([6.0, 0.0, 0.0]))
+    init = (ref.vertices @ off.T + [8.0, 0.0, 0.0]) @ R.T + t  # a poor initial map
+    reg = register_to_scan(ref.vertices, ref.faces, basis.evecs, lm_face, lm_bary, moved.vertices,
+                           moved.faces, init, schedule=(3, 6, 10, 20, 30))
+    err = np.linalg.norm(reg.landmarks - moved.landmarks, axis=1)
+    print(f"\nregistration of a remeshed, moved face: landmark error mean {err.mean():.2f} mm, "
+          f"max {err.max():.2f}; rms {reg.rms:.2f} mm")
+    assert err.mean() < 1.5  # measured 1.05 mm (from 12.9 mm at the start)
+    assert np.allclose(reg.rotation @ reg.rotation.T, np.eye(3), atol=1e-9) and reg.scale == 1.0
+    assert reg.vertices.shape == ref.vertices.shape and not np.shares_memory(reg.vertices, ref.vertices)
