@@ -449,3 +449,18 @@ def test_output_that_is_a_file_and_bad_numbers_are_one_line_errors(tmp_path, cap
     with pytest.raises(SystemExit) as e:
         main(["synth", "-o", str(tmp_path / "s"), "--vertices", "10"])
     assert e.value.code == 2 and "--vertices" in capfd.readouterr().err
+
+
+def test_correspond_command_skips_a_bad_scan(tmp_path, good_meshes, capfd):
+    folder = tmp_path / "scans"
+    folder.mkdir()
+    _write_good(folder, "ref", good_meshes[0])
+    _write_good(folder, "other", good_meshes[1], landmarks=False)
+    (folder / "broken.obj").write_text("v 0 0 0\nv 1 0 0\nf 1 2 3\n")
+    (folder / "unreadable.obj").mkdir()
+    rc = main(["correspond", str(folder), "-o", str(tmp_path / "out"), "-q"])
+    err = capfd.readouterr().err
+    assert rc == 0 and "Traceback" not in err
+    assert (tmp_path / "out" / "other.ljson").exists()
+    failed = json.loads((tmp_path / "out" / "failed.json").read_text())
+    assert sorted(Path(f["scan"]).name for f in failed) == ["broken.obj", "unreadable.obj"]
