@@ -1015,7 +1015,10 @@ def _groupwise(lam, A, S, alpha, reference, orthonormal, init, prior, max_iter, 
 #: Below this many (point, query) pairs nearest neighbours are found by brute force
 #: (blocked matrix products): at 2k x 3k vertices in 30-60 dimensions that took 0.03-0.05 s
 #: against 0.03-0.17 s for sklearn's KD-tree, whose pruning weakens with the dimension;
-#: at 10k x 12k the KD-tree was already 3x faster, and at 50k x 50k ~0.9 s (30-D).
+#: at 10k x 12k the KD-tree was already 3x faster, and at 50k x 50k ~0.9 s (30-D). But on the
+#: ~8k-vertex decimated ICT-FaceKit copies that :mod:`mmbuild.correspond` now maps, ZoomOut's
+#: 30-60-D queries took 3.6 s each in the KD-tree against 0.7 s by brute force (one BLAS
+#: thread), so brute force is used up to 1.2e8 pairs (11k x 11k).
 _BRUTE_PAIRS = 1.2e8
 
 #: Above this many (point, query) pairs, and when both meshes' faces are given, nearest
