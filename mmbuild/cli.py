@@ -317,6 +317,62 @@ def _cmd_evaluate(args) -> int:
     return 0
 
 
+def _load_registered(path):
+    """A registered mesh (PLY of a build's ``correspondence/``): vertices, faces, colours."""
+    from mmbuild.io import load_mesh
+
+    m = load_mesh(path, landmarks=False)
+    if m.vertex_colors is None:
+        raise InputError(path, "has no vertex colours (registered meshes of a build carry them)")
+    return m
+
+
+def _write_result(out: Path, stem: str, vertices, faces, colors, rast) -> None:
+    import numpy as np
+
+    from mmbuild.io import save_mesh_ply, write_image
+    from mmbuild.render import render_mesh
+
+    cols = None if colors is None else np.clip(colors, 0.0, 1.0)
+    save_mesh_ply(out / f"{stem}.ply", vertices, faces, colors=cols)
+    write_image(out / f"{stem}.png", render_mesh(vertices, faces, cols, size=512, rasteriser=rast)[..., :3])
+
+
+def _cmd_morph(args) -> int:
+    """Shape + texture interpolation (and exaggeration) between two registered meshes."""
+    from mmbuild.morph import morph
+    from mmbuild.rasterise import UVRasteriser
+
+    a, b = _load_registered(args.a), _load_registered(args.b)
+    if a.n_vertices != b.n_vertices:
+        raise InputError(args.b, f"has {b.n_vertices} vertices, {args.a} has {a.n_vertices}: registered meshes "
+                                 "of one build are needed")
+    out = output_folder(args.output)
+    results = morph(a.vertices, b.vertices, args.weights, colors_a=a.vertex_colors, colors_b=b.vertex_colors)
+    with UVRasteriser() as rast:
+        for w, (v, c) in zip(args.weights, results):
+            _write_result(out, f"morph_{w:g}", v, a.faces, c, rast)
+    print(f"{len(results)} morph(s) between {args.a.name} and {args.b.name} (weights {' '.join(f'{w:g}' for w in args.weights)})"
+          f" -> {out} (.ply + shaded .png)")
+    return 0
+
+
+def _cmd_transfer(args) -> int:
+    """Texture transfer: each destination's geometry with the source's colours."""
+    from mmbuild.morph import transfer_colors
+    from mmbuild.rasterise import UVRasteriser
+
+    src = _load_registered(args.src)
+    out = output_folder(args.output)
+    with UVRasteriser() as rast:
+        for p in args.dst:
+            dst = _load_registered(p)
+            v, c = transfer_colors(src.vertex_colors, dst.vertices)
+            _write_result(out, f"{Path(p).stem}_with_{Path(args.src).stem}", v, dst.faces, c, rast)
+    print(f"colours of {args.src.name} on {len(args.dst)} mesh(es) -> {out} (.ply + shaded .png)")
+    return 0
+
+
 def _cmd_bench(args) -> int:
     from mmbuild.bench import run_bench
 
@@ -465,6 +521,21 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--samples", type=_positive_int(1, 100000), default=200,
                     help="random model instances for the specificity")
     ev.set_defaults(func=_cmd_evaluate)
+
+    mo = command("morph", "shape and texture interpolation between two registered meshes (weights outside "
+                          "[0, 1] exaggerate)")
+    mo.add_argument("a", type=Path, help="registered mesh A (a build's correspondence/<scan>.ply)")
+    mo.add_argument("b", type=Path, help="registered mesh B (same build)")
+    mo.add_argument("-o", "--output", type=Path, required=True, help="output folder")
+    mo.add_argument("--weights", type=float, nargs="+", default=[0.0, 0.25, 0.5, 0.75, 1.0],
+                    help="0 = A, 1 = B; 1.5 = B + 0.5 (B - A)")
+    mo.set_defaults(func=_cmd_morph)
+
+    tr = command("transfer", "texture transfer: DST's geometry with SRC's colours (registered meshes)")
+    tr.add_argument("src", type=Path, help="registered mesh whose colours are carried")
+    tr.add_argument("dst", type=Path, nargs="+", help="registered meshes that get them")
+    tr.add_argument("-o", "--output", type=Path, required=True, help="output folder")
+    tr.set_defaults(func=_cmd_transfer)
 
     b = command("bench", "print a timing table of the pipeline stages")
     b.add_argument("--quick", action="store_true", help="small sizes only (a smoke run)")
