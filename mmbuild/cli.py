@@ -373,6 +373,36 @@ def _cmd_transfer(args) -> int:
     return 0
 
 
+def _cmd_export(args) -> int:
+    """A built model in another format."""
+    import numpy as np
+
+    from mmbuild.export import load_statismo, save_component_meshes, save_eos, save_npz, save_statismo
+
+    model_dir = Path(args.model_dir)
+    model = load_statismo(model_dir / "model.h5")
+    out = output_folder(args.output)
+    if args.format == "eos":
+        uv = None
+        tpl = model_dir / "template.npz"
+        if tpl.is_file():
+            with np.load(tpl, allow_pickle=False) as t:
+                (h, w), px = t["size"], t["pixels"]
+            if len(px) == model.n_vertices:  # reference-UV position of each vertex, origin top-left
+                uv = np.stack([(px[:, 0] + 0.5) / w, (px[:, 1] + 0.5) / h], 1)
+        files = save_eos(out, model, texture_coordinates=uv)
+        print(f"eos model -> {files['model']} (landmark mapping {files['mapping'].name}; "
+              f"load with eos.morphablemodel.load_model)")
+    elif args.format == "statismo":
+        print(f"statismo model -> {save_statismo(out / 'model.h5', model)}")
+    elif args.format == "npz":
+        print(f"npz model -> {save_npz(out / 'model.npz', model)}")
+    else:
+        save_component_meshes(out, model)
+        print(f"mean and ±3σ meshes -> {out}")
+    return 0
+
+
 def _cmd_bench(args) -> int:
     from mmbuild.bench import run_bench
 
@@ -536,6 +566,12 @@ def build_parser() -> argparse.ArgumentParser:
     tr.add_argument("dst", type=Path, nargs="+", help="registered meshes that get them")
     tr.add_argument("-o", "--output", type=Path, required=True, help="output folder")
     tr.set_defaults(func=_cmd_transfer)
+
+    ex = command("export", "write a built model in another format (eos for eos-py's fitting)")
+    ex.add_argument("model_dir", type=Path, help="a build output folder (model.h5, template.npz)")
+    ex.add_argument("--format", choices=("eos", "statismo", "npz", "ply"), default="eos", help="output format")
+    ex.add_argument("-o", "--output", type=Path, required=True, help="output folder")
+    ex.set_defaults(func=_cmd_export)
 
     b = command("bench", "print a timing table of the pipeline stages")
     b.add_argument("--quick", action="store_true", help="small sizes only (a smoke run)")

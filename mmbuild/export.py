@@ -55,6 +55,7 @@ __all__ = [
     "load_npz",
     "save_component_meshes",
     "write_ply",
+    "save_eos",
 ]
 
 log = logging.getLogger(__name__)
@@ -517,3 +518,87 @@ def save_component_meshes(folder, model: Model, *, n_components: int = 3,
                                          v, model.faces, c))
     log.info("save_component_meshes: wrote %d meshes to %s", len(written), folder)
     return written
+
+
+# --------------------------------------------------------------------------------------
+# eos (https://github.com/patrikhuber/eos), through eos-py
+# --------------------------------------------------------------------------------------
+
+EOS_MAPPING_FILE = "ibug_to_mmbuild.txt"
+
+
+def save_eos(folder, model: Model, *, landmark_indices: np.ndarray | None = None,
+             texture_coordinates: np.ndarray | None = None) -> dict:
+    """Write a model that ``eos.morphablemodel.load_model`` reads, with its landmark mapping.
+
+    Files in ``folder``: ``model.bin`` (eos's cereal format, written by eos-py itself) and
+    ``ibug_to_mmbuild.txt``, the ``eos.core.LandmarkMapper`` file from the 68 iBUG landmark
+    ids to the model's landmark names (``lm01`` ... ``lm68``, stored in the model as vertex
+    definitions: eos reads a bare number there as a vertex index, so names are used). eos's
+    fitting needs an expression model; a model without one gets a single all-zero
+    blendshape named ``neutral`` (its coefficient stays 0 and changes nothing).
+
+    Parameters
+    ----------
+    folder : path-like
+        Created if missing.
+    model : Model
+    landmark_indices : (L,) int64, optional
+        Template landmark vertices (default ``model.landmark_indices``).
+    texture_coordinates : (n, 2) float64, optional
+        Per-vertex UVs in [0, 1], origin at the top-left (eos's convention).
+
+    Returns
+    -------
+    dict
+        ``{"model": Path, "mapping": Path}``.
+
+    Raises
+    ------
+    InputError
+        eos-py is not installed (``pip install eos-py``), or the landmarks are missing.
+    """
+    try:
+        import eos
+    except ImportError:
+        raise InputError("eos", "the eos export needs eos-py: pip install eos-py") from None
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    lm = model.landmark_indices if landmark_indices is None else np.asarray(landmark_indices, dtype=np.int64)
+    if lm is None or len(lm) == 0:
+        raise InputError("landmark_indices", "the model has no landmark vertices to map the iBUG points to")
+    n = model.n_vertices
+    tris = np.asarray(model.faces, dtype=np.int64).tolist()
+
+    def pca(mean, comps, var):
+        basis = np.asarray(comps, dtype=np.float64).reshape(len(comps), -1).T
+        return eos.morphablemodel.PcaModel(np.asarray(mean, np.float32).reshape(-1), basis.astype(np.float32),
+                                           np.asarray(var, np.float32), tris)
+
+    shape = pca(model.mean_shape, model.shape_components, model.shape_variances)
+    if model.has_color:
+        color = pca(model.mean_color, model.color_components, model.color_variances)
+    else:
+        color = eos.morphablemodel.PcaModel()
+    neutral = eos.morphablemodel.Blendshape()
+    neutral.name = "neutral"
+    neutral.deformation = np.zeros(3 * n, np.float32)
+    defs = {f"lm{i + 1:02d}": int(v) for i, v in enumerate(lm)}
+    kw = {"vertex_definitions": defs}
+    if texture_coordinates is not None:
+        uv = np.asarray(texture_coordinates, dtype=np.float64)
+        if uv.shape != (n, 2):
+            raise InputError("texture_coordinates", f"must have shape ({n}, 2), got {uv.shape}")
+        kw["texture_coordinates"] = uv.tolist()
+    mm = eos.morphablemodel.MorphableModel(shape, [neutral], color, **kw)
+    path = folder / "model.bin"
+    with atomic_path(path) as tmp:
+        eos.morphablemodel.save_model(mm, str(tmp))
+    mapping = folder / EOS_MAPPING_FILE
+    text = ("# mmbuild: the 68 iBUG / Multi-PIE landmark ids (lhs) to this model's landmark names (rhs)\n"
+            "[landmark_mappings]\n" + "".join(f'{i + 1} = "lm{i + 1:02d}"\n' for i in range(len(lm))))
+    with atomic_path(mapping) as tmp:
+        tmp.write_text(text)
+    log.info("eos model (%d shape, %d colour components) -> %s", model.n_shape_components,
+             model.n_color_components, path)
+    return {"model": path, "mapping": mapping}

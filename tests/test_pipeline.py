@@ -266,3 +266,31 @@ def test_kill_9_at_each_stage_then_resume_gives_the_uninterrupted_model(tmp_path
         for k in ref:
             np.testing.assert_array_equal(got[k], ref[k], err_msg=f"{k} after a kill at {stage}")
         assert not list(out.rglob(".*.tmp*"))
+
+
+def test_eos_export_loads_in_eos_and_fits_projected_landmarks(builds, tmp_path):
+    """`mmbuild export --format eos`: eos-py loads the model, and fit_shape_and_pose on the 2D
+    projections of a model instance's template landmarks returns a mesh and recovers the
+    instance's coefficients."""
+    eos = pytest.importorskip("eos")
+    from mmbuild.cli import main
+    from mmbuild.export import load_statismo
+
+    _, folder = builds[True]
+    assert main(["export", str(folder), "--format", "eos", "-o", str(tmp_path), "-q"]) == 0
+    model = load_statismo(folder / "model.h5")
+    back = eos.morphablemodel.load_model(str(tmp_path / "model.bin"))
+    np.testing.assert_allclose(back.get_shape_model().get_mean(), model.mean_shape.ravel(), atol=1e-4)
+    assert back.get_shape_model().get_num_principal_components() == model.n_shape_components
+    assert len(back.get_landmark_definitions()) == 68 and len(back.get_texture_coordinates()) == model.n_vertices
+    mapper = eos.core.LandmarkMapper(str(tmp_path / "ibug_to_mmbuild.txt"))
+    lm = model.landmark_indices
+    c = model.mean_shape[lm].mean(0)
+    s = 200 / np.ptp(model.mean_shape[lm][:, :2], axis=0).max()
+    for alpha in ([0.0] * model.n_shape_components, [2.0] + [0.0] * (model.n_shape_components - 1)):
+        pts = model.instance(np.array(alpha))[0][lm]
+        marks = [eos.core.Landmark(str(i + 1), [float(256 + s * (x - c[0])), float(256 - s * (y - c[1]))])
+                 for i, (x, y, _) in enumerate(pts)]
+        mesh, _, coeffs, _ = eos.fitting.fit_shape_and_pose(back, marks, mapper, 512, 512, lambda_identity=1.0)
+        assert len(mesh.vertices) == model.n_vertices
+        assert abs(coeffs[0] - alpha[0]) < 0.6, coeffs[:3]
