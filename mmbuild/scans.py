@@ -24,6 +24,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from mmbuild.io import MESH_SUFFIXES, find_landmarks, load_mesh
+from mmbuild.io.meshes import UNITS_MM
 from mmbuild.mesh import InputError, TexturedMesh
 
 __all__ = ["MESH_SUFFIXES", "TEXTURE_SIDECAR_SUFFIXES", "UNITS_MM", "ScanSource", "discover_scans",
@@ -33,8 +34,6 @@ log = logging.getLogger(__name__)
 
 TEXTURE_SIDECAR_SUFFIXES = (".png", ".jpg", ".jpeg", ".exr", ".tif", ".tiff")
 
-#: millimetres per unit of each unit name a manifest may give
-UNITS_MM = {"mm": 1.0, "cm": 10.0, "m": 1000.0, "in": 25.4}
 
 MANIFEST = "scans.csv"
 

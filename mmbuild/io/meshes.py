@@ -28,7 +28,7 @@ MESH_SUFFIXES = (".obj", ".ply", ".glb", ".gltf", ".off")
 """File suffixes :func:`load_mesh` understands (case-insensitive)."""
 
 #: millimetres per unit
-_UNITS_MM = {"mm": 1.0, "cm": 10.0, "m": 1000.0, "in": 25.4}
+UNITS_MM = {"mm": 1.0, "cm": 10.0, "m": 1000.0, "in": 25.4}
 
 _MESH_READERS = {".obj": _read_obj, ".ply": _read_ply, ".off": _read_off,
                  ".glb": _read_gltf, ".gltf": _read_gltf}
@@ -99,9 +99,9 @@ def load_mesh(path, *, texture=None, landmarks=None, flip_v: bool | None = None,
                                f"(supported: {', '.join(MESH_SUFFIXES)})")
     scale = 1.0
     if units is not None:
-        if units not in _UNITS_MM:
-            raise InputError("units", f"must be one of {', '.join(_UNITS_MM)}, got {units!r}")
-        scale = _UNITS_MM[units]
+        if units not in UNITS_MM:
+            raise InputError("units", f"must be one of {', '.join(UNITS_MM)}, got {units!r}")
+        scale = UNITS_MM[units]
     raw = reader(path, want_texture=texture is None, allow_outside=allow_outside)
     external = texture is not None
     if texture is None and raw.texture is None and fallback_texture is not None:
