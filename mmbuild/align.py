@@ -819,5 +819,10 @@ def local_residual(ref_pixels: np.ndarray, residual: np.ndarray, size, *, radius
     xs, ys = coarse_axis(w, stride), coarse_axis(h, stride)
     gx, gy = np.meshgrid(xs, ys)
     g = np.stack([gx.ravel(), gy.ravel()], 1)
-    k = np.exp(-((g[:, None, :] - c[None, :, :]) ** 2).sum(-1) / (2 * radius ** 2))
-    return upsample_coarse((k @ coef).reshape(ys.size, xs.size, 2), (h, w), stride).astype(np.float32)
+    out = np.empty((len(g), 2))
+    step = max(1, 2_000_000 // max(1, len(c)))  # bounds the (points, landmarks) kernel block
+    for a in range(0, len(g), step):
+        q = g[a:a + step]
+        d2 = (q[:, None, 0] - c[None, :, 0]) ** 2 + (q[:, None, 1] - c[None, :, 1]) ** 2
+        out[a:a + step] = np.exp(-d2 / (2 * radius ** 2)) @ coef
+    return upsample_coarse(out.reshape(ys.size, xs.size, 2), (h, w), stride).astype(np.float32)
