@@ -127,7 +127,10 @@ class BuildConfig:
     landmark_consensus_passes : int
         When the landmarks are noisier than ``landmark_flow_error`` and the flow runs:
         passes that fuse each scan's landmarks with where the group's aligned maps put
-        them, then redo TPS + flow (:func:`mmbuild.align.consensus_landmarks`).
+        them, then redo TPS + flow (:func:`mmbuild.align.consensus_landmarks`). Off by
+        default: each pass costs a second TPS + flow per scan (1.7x the previous align time
+        for one person's expressions); 1 took 2 mm RMS landmark noise on one synthetic
+        person from 1.52 to 0.63 mm.
     landmark_local_radius : float
         With a smoothing landmark TPS, each landmark's residual (the part of its position
         the smooth spline does not follow) is added back within about this radius (mm),
@@ -209,7 +212,7 @@ class BuildConfig:
     landmark_noise: str = "auto"
     landmark_noise_floor: float = 0.0
     landmark_flow_error: float = 1.0
-    landmark_consensus_passes: int = 1
+    landmark_consensus_passes: int = 0
     landmark_local_radius: float = 2.0
     flow_skin_check: bool = True
     flow_skin_threshold: float = 0.25

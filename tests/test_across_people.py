@@ -53,6 +53,6 @@ def test_new_options_are_validated(option, value):
 
 def test_alignment_options_change_the_alignment_key_and_the_region_does_not():
     base = BuildConfig()
-    for k, v in (("landmark_noise", "off"), ("flow_skin_check", False), ("landmark_consensus_passes", 0)):
+    for k, v in (("landmark_noise", "off"), ("flow_skin_check", False), ("landmark_consensus_passes", 1)):
         assert BuildConfig(**{k: v}).align_key() != base.align_key()
     assert BuildConfig(template_region="face").align_key() == base.align_key()
