@@ -57,8 +57,10 @@ COLOR_WEIGHT = 6.0
 #: Vertices of the shipped reference face (:func:`shipped_reference`).
 SHIPPED_REFERENCE_VERTICES = 8000
 
-#: Vertex count of the decimated copies the spectral work runs on (see ``spectrum``).
-DECIMATE_TO = 8000
+#: Vertex count of the decimated copies the spectral work runs on (see ``spectrum``); ``None``
+#: (default): the full scans. 8000 makes the spectral work ~8k-vertex whatever the scan
+#: (1.1-2 s per scan) but raised the maps' landmark error on 6 hard ICT scans 5.16 -> 5.54 mm.
+DECIMATE_TO = None
 
 
 #: Name (and ``source``) of the landmarked reference face that comes with the package.
@@ -227,7 +229,7 @@ class LandmarkTransfer:
 def transfer_landmarks(reference: TexturedMesh, scans: list, *, k: int = 30, k_basis: int = 60,
                        mode: str = "pairwise", orthonormal: bool = False, refine: bool | None = None,
                        zoom_step: int = 5, zoom_samples: int | None = 10000, spectral_every=SPECTRAL_EVERY,
-                       extrinsic: bool = True, cache_dir=None, spectra: list | None = None) -> list:
+                       extrinsic: bool = False, cache_dir=None, spectra: list | None = None) -> list:
     """Carry the reference's landmarks to scans without landmarks.
 
     Parameters
@@ -262,7 +264,10 @@ def transfer_landmarks(reference: TexturedMesh, scans: list, *, k: int = 30, k_b
         (3, 10): ICT-FaceKit 5.38 / 4.89 mm, synthetic faces 2.51 / 2.54 mm.
     extrinsic : bool
         Refine the landmarks by registering the reference onto each scan, started from the
-        point map (:func:`mmbuild.register.register_to_scan`; default on).
+        point map (:func:`mmbuild.register.register_to_scan`). Off by default: on 6 hard
+        ICT scans it lowered the landmark error before alignment (5.5 -> 3.1-3.3 mm), but in
+        the 20-scan benchmark build (examples/bench_no_landmarks.py) some registrations
+        failed and the model's spread grew to 5.3 mm.
     cache_dir : path-like, optional
     spectra : list of Spectrum, optional
         Precomputed (:func:`spectrum`), ``[reference] + scans`` in order.

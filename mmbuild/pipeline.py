@@ -181,8 +181,9 @@ class BuildConfig:
         gave 3.24 against 3.07 mm landmark error, at 1.3x the time).
     correspond_extrinsic : bool
         Refine the transferred landmarks by registering the reference onto each scan
-        (:func:`mmbuild.register.register_to_scan`): on hard ICT-FaceKit scans 5.5 -> 3.1 mm
-        landmark error before alignment.
+        (:func:`mmbuild.register.register_to_scan`): on 6 hard ICT-FaceKit scans 5.5 -> 3.1 mm
+        landmark error before alignment, but off by default: in the 20-scan benchmark build
+        some registrations failed and the spread grew (examples/bench_no_landmarks.py).
     units : {"mm", "auto"}
         ``"mm"``: every scan must be in millimetres (a scan whose landmarks are ~1000×
         too small is recorded in ``failed.json`` as "looks like metres"); ``"auto"``:
@@ -228,7 +229,7 @@ class BuildConfig:
     correspond_k: int = 30
     correspond_orthonormal: bool = False
     correspond_refine: bool = True
-    correspond_extrinsic: bool = True
+    correspond_extrinsic: bool = False
     units: str = "mm"
     allow_outside_paths: bool = False
 

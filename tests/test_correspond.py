@@ -129,7 +129,8 @@ def test_build_without_any_landmarks(tmp_path, gl_rasteriser, caplog):
     print(f"\nbuild, landmarked: {out[False].mean:.3f} mm; no landmarks at all (shipped reference): "
           f"{out[True].mean:.3f} mm (ratio {out[True].mean / out[False].mean:.2f})")
     assert any("shipped reference" in r.getMessage() for r in caplog.records)
-    # measured 0.888 vs 0.512 mm (1.73x): issue 12 asks for 1.5x, not reached yet; this bound
+    # measured 0.952 vs 0.512 mm (1.86x; 0.888 = 1.73x with correspond_extrinsic): issue 12 asks
+    # for 1.5x, not reached yet; this bound
     # guards the shipped-reference build against regressions
     assert out[True].mean < 2.0 * out[False].mean
 
