@@ -33,12 +33,13 @@ from pathlib import Path
 
 import numpy as np
 
-from mmbuild.io import MESH_SUFFIXES, save_npy, save_npz, save_text
+from mmbuild.io import MESH_SUFFIXES, save_npy, save_npz, save_text, write_failed
 from mmbuild.align import (TPSFailure, align_scans, estimate_landmark_noise, flow_feature, landmark_pixels,
                            pixels_per_mm, reference_landmarks, texture_agreement)
 from mmbuild.checks import check_scan
 from mmbuild.mesh import InputError, MmbuildError, TexturedMesh
 from mmbuild.placement import place
+from mmbuild.progress import progress as progress_bars
 from mmbuild.scans import ScanSource, discover_scans, has_landmarks, load_source, source_label
 from mmbuild.resample import Template, grid_template, resample
 from mmbuild.tps import warp_image, warp_mask
@@ -490,14 +491,6 @@ def _fault(failed: list, src, stage: str, exc: BaseException, name: str) -> None
     failed.append({"scan": source_label(src), "stage": stage, "error": str(exc)})
 
 
-def _progress(enabled: bool):
-    if not enabled:
-        return lambda it, **kw: it
-    from tqdm import tqdm
-
-    return lambda it, **kw: tqdm(it, dynamic_ncols=True, unit="scan", **kw)
-
-
 # --------------------------------------------------------------------------------------
 # the build
 # --------------------------------------------------------------------------------------
@@ -535,7 +528,7 @@ def build(scans, out, config: BuildConfig | None = None, *, attributes=None, pro
     out = Path(out)
     (out / "cache").mkdir(parents=True, exist_ok=True)
     _remove_stale_temporaries(out)
-    bar = _progress(progress)
+    bar = progress_bars(progress)
     timings = {}
     failed = []
     scans = list(scans)
@@ -748,7 +741,7 @@ def build(scans, out, config: BuildConfig | None = None, *, attributes=None, pro
                                        if template.landmark_indices is not None else np.zeros(0, np.int64),
                                        "size": np.array(template.size), "layout": np.array(json.dumps(layout.to_dict()))})
     timings["model+export"] = time.perf_counter() - t0
-    _write_failed(out, failed)
+    write_failed(out, failed)
     peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
     log.info("built a model from %d scans (%d failed): %s", n, len(failed),
              ", ".join(f"{k} {v:.1f}s" for k, v in timings.items()))
@@ -768,7 +761,7 @@ class _ScanFault(Exception):
 
 def _need_two(ok_idx, out: Path, failed: list, what: str) -> None:
     if len(ok_idx) < 2:
-        _write_failed(out, failed)
+        write_failed(out, failed)
         raise MmbuildError(f"only {len(ok_idx)} scan(s) could be {what}; a model needs at least 2 "
                            f"(see {out / 'failed.json'} for why the others were skipped)")
 
@@ -1118,11 +1111,3 @@ def _complete(model, shape: np.ndarray, present: np.ndarray) -> np.ndarray:
     proj = model.project(np.nan_to_num(shape), mask=present, align=True)
     rec = model.instance(proj.alpha)[0]
     return proj.to_model.inverse().apply(rec)
-
-
-def _write_failed(out: Path, failed: list) -> None:
-    path = out / "failed.json"
-    if failed:
-        save_text(path, json.dumps(failed, indent=2))
-    elif path.exists():
-        path.unlink()
