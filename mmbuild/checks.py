@@ -130,11 +130,13 @@ def check_landmarks(mesh: TexturedMesh, *, expected: int | None = 68, max_offset
     from scipy.spatial import cKDTree
 
     diag = float(np.linalg.norm(np.ptp(mesh.vertices, axis=0)))
-    pairs = cKDTree(lm).query_pairs(1e-6 * max(diag, 1e-300), output_type="ndarray")
-    if len(pairs):
-        a, b = (int(x) for x in pairs[0])
-        raise InputError(mesh.source, f"landmarks {a} and {b} are the same point; {len(pairs)} coincident "
-                                      "pair(s) in all")
+    # a closed mouth legitimately puts inner-lip landmarks on one point; a collapsed set
+    # (most landmarks on a few points) is a broken file or a failed landmark transfer
+    tree = cKDTree(lm)
+    groups = {min(g) for g in tree.query_ball_point(lm, 1e-6 * max(diag, 1e-300))}
+    if len(groups) < max(3, lm.shape[0] // 2):
+        raise InputError(mesh.source, f"its {lm.shape[0]} landmarks fall on only {len(groups)} distinct "
+                                      "point(s): a collapsed landmark set")
     d, _ = cKDTree(mesh.vertices).query(lm)
     far = np.flatnonzero(d > max_offset * diag)
     if far.size:

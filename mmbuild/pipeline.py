@@ -589,7 +589,6 @@ def build(scans, out, config: BuildConfig | None = None, *, attributes=None, pro
                     save_text(key_file, key)
                     recomputed.append(name)
                 px = np.load(folder / "landmarks_px.npy", allow_pickle=False)
-                _check_landmark_pixels(px, source_label(src))
                 ok_idx.append(i)
                 keys.append(key)
                 lm_px_list.append(px)
@@ -764,17 +763,6 @@ def _need_two(ok_idx, out: Path, failed: list, what: str) -> None:
         write_failed(out, failed)
         raise MmbuildError(f"only {len(ok_idx)} scan(s) could be {what}; a model needs at least 2 "
                            f"(see {out / 'failed.json'} for why the others were skipped)")
-
-
-def _check_landmark_pixels(px: np.ndarray, label: str, *, min_px: float = 1e-3) -> None:
-    """Refuse landmarks that land on one UV pixel (the thin-plate spline needs distinct points)."""
-    from scipy.spatial import cKDTree
-
-    pairs = cKDTree(px).query_pairs(min_px, output_type="ndarray")
-    if len(pairs):
-        a, b = (int(x) for x in pairs[0])
-        raise InputError(label, f"landmarks {a} and {b} coincide in the UV image (at pixel "
-                                f"{px[a, 0]:.1f}, {px[a, 1]:.1f}); {len(pairs)} coincident pair(s) in all")
 
 
 def _align(good, trusted, lm_px, ref_lm, map_file, uv, scans, ok_idx, transferred, layout, out: Path,

@@ -195,7 +195,7 @@ def case_list():
         lm[30] += [1e9, 0, 0]
         _with_landmarks(f, s, m, lm)
 
-    @case("coincident_landmarks", ["same point"])
+    @case("collapsed_landmarks", ["distinct point"])
     def _(f, s, m):
         _with_landmarks(f, s, m, np.repeat(m.landmarks[30:31], 68, axis=0))
 
