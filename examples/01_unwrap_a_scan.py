@@ -10,8 +10,8 @@ rasterised offscreen; the UV images and a preview PNG are written to OUT.
 import argparse
 from pathlib import Path
 
-from mmbuild.synth import make_face
-from mmbuild.uvmap import save_uv_images, unwrap_scan
+from mmbuild.datasets.synth.faces import make_face
+from mmbuild.uv.scan import save_uv_images, unwrap_scan
 
 
 def main(argv=None):

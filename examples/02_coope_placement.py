@@ -11,8 +11,8 @@ import argparse
 
 import numpy as np
 
-from mmbuild.placement import fit_circle, fit_sphere, place
-from mmbuild.synth import make_face
+from mmbuild.uv.placement import fit_circle, fit_sphere, place
+from mmbuild.datasets.synth.faces import make_face
 
 
 def main(argv=None):

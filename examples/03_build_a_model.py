@@ -13,9 +13,9 @@ import argparse
 from pathlib import Path
 
 
-from mmbuild import synth
-from mmbuild.metrics import synth_correspondence_error
-from mmbuild.pipeline import BuildConfig, build
+from mmbuild.datasets import synth
+from mmbuild.datasets.metrics import synth_correspondence_error
+from mmbuild.build import BuildConfig, build
 
 
 def ground_truth_error(res):
@@ -34,7 +34,7 @@ def main(argv=None):
                                 atlas="shuffled")
     scans = [f.mesh.replace(name=f"face_{i:02d}") for i, f in enumerate(faces)]
     truth = [{"gt_s": f.st[:, 0], "gt_t": f.st[:, 1]} for f in faces]
-    cfg = BuildConfig(size=size, template_spacing=size / 256)
+    cfg = BuildConfig.from_dict({"uv.size": size, "template.spacing": size / 256})
     res = build(scans, args.out, cfg, attributes=truth)
     err = ground_truth_error(res)
     m = res.model

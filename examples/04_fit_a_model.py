@@ -12,10 +12,10 @@ from pathlib import Path
 
 import numpy as np
 
-from mmbuild import synth
-from mmbuild.fit import fit_scan, load_reference
+from mmbuild.datasets import synth
+from mmbuild.model.fit import fit_scan, load_reference
 from mmbuild.mesh import closest_points
-from mmbuild.pipeline import BuildConfig, build
+from mmbuild.build import BuildConfig, build
 
 
 def main(argv=None):
@@ -27,7 +27,7 @@ def main(argv=None):
 
     faces = synth.make_database(n, seed=3, n_vertices=nv, pose="random", atlas="shuffled")
     res = build([f.mesh.replace(name=f"face_{i:02d}") for i, f in enumerate(faces)], args.out,
-                BuildConfig(size=size, template_spacing=size / 256))
+                BuildConfig.from_dict({"uv.size": size, "template.spacing": size / 256}))
 
     rng = np.random.default_rng(1234)
     scan = synth.make_face(identity=rng.standard_normal(synth.N_IDENTITY), n_vertices=nv,

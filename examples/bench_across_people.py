@@ -41,10 +41,8 @@ from pathlib import Path
 import numpy as np
 from scipy.spatial import cKDTree
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
-
-import ict  # noqa: E402  (tests/ict.py)
-from mmbuild.pipeline import BuildConfig, build  # noqa: E402
+from mmbuild.datasets import ict
+from mmbuild.build import BuildConfig, build  # noqa: E402
 
 # (people, expressions per person, open-mouth share, vertices range, max pose deg, noise range,
 #  landmark noise RMS mm)
@@ -57,20 +55,12 @@ SETS = {
 QUICK = {"neutral": 8, "expr": 4, "noisy": 4, "person": 1}  # people per set with --quick
 #: the alignment defaults before issue 11 (TPS interpolating the landmarks, flow on texture +
 #: mean curvature anchored at the landmarks, the landmark-hull template)
-PREVIOUS = dict(landmark_noise="off", flow_skin_check=False, flow_channels=("texture", "curvature"),
-                template_region="face")
-CONFIGS = {"tps": dict(PREVIOUS, flow=False), "previous": PREVIOUS, "new": {},
-           "new-all": dict(template_region="all")}
+PREVIOUS = {"align.landmark_noise": "off", "flow.skin_check": False, "flow.channels": ("texture", "curvature"),
+            "template.region": "face"}
+CONFIGS = {"tps": dict(PREVIOUS, **{"flow.enabled": False}), "previous": PREVIOUS, "new": {},
+           "new-all": {"template.region": "all"}}
 DIST_BINS = (0.0, 3.0, 8.0, 15.0, 25.0, 40.0, np.inf)
 REGIONS = ("forehead", "eyes", "nose", "mouth/chin", "cheeks", "sides")
-
-
-def _known(cfg: dict) -> dict:
-    """Drop options this checkout's BuildConfig lacks (so the script runs on older trees)."""
-    import dataclasses
-
-    names = {f.name for f in dataclasses.fields(BuildConfig)}
-    return {k: v for k, v in cfg.items() if k in names}
 
 
 def random_pose(rng, max_deg: float, max_shift: float = 50.0):
@@ -224,7 +214,7 @@ def main(argv=None) -> int:
             attrs = [t.attributes() for t in truths]
             for cname in args.configs:
                 opts = dict(CONFIGS[cname], **(extra if cname.startswith("new") else {}))
-                cfg = BuildConfig(size=size, template_spacing=size / 256, **_known(opts))
+                cfg = BuildConfig.from_dict({"uv.size": size, "template.spacing": size / 256, **opts})
                 t0 = time.perf_counter()
                 # one folder per set: the configurations share the unwrapped UV images
                 res = build(scans, root / name, cfg, attributes=attrs)

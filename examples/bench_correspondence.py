@@ -3,7 +3,7 @@
 Each dataset is one landmarked reference plus ``--n`` remeshed, posed, textured scans of
 other people whose landmarks are withheld. For pairwise (equation 8 with the orientation
 term), groupwise (equations 2/5, cycle-consistent) and orthonormal groupwise maps, all
-refined by ZoomOut as :func:`mmbuild.correspond.transfer_landmarks` does by default, it
+refined by ZoomOut as :func:`mmbuild.correspond.transfer.transfer_landmarks` does by default, it
 prints a Markdown table of
 
 * landmark transfer error: transferred landmark to the scan's true landmark (mm);
@@ -24,11 +24,9 @@ from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
-
-import ict  # noqa: E402  (tests/ict.py: ICT-FaceKit scans with ground truth)
-from mmbuild import synth  # noqa: E402
-from mmbuild.correspond import spectrum, transfer_landmarks  # noqa: E402
+from mmbuild.datasets import ict
+from mmbuild.datasets import synth  # noqa: E402
+from mmbuild.correspond.transfer import spectrum, transfer_landmarks  # noqa: E402
 
 METHODS = {"pairwise": dict(mode="pairwise"), "groupwise": dict(mode="groupwise"),
            "orthonormal groupwise": dict(mode="groupwise", orthonormal=True)}

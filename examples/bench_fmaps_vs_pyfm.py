@@ -1,4 +1,4 @@
-"""Time mmbuild.fmaps at face-scan sizes, and compare it with pyFM (``pip install pyfmaps``).
+"""Time mmbuild.correspond.fmaps at face-scan sizes, and compare it with pyFM (``pip install pyfmaps``).
 
 Synthetic face-like height fields ``z = h(x, y)`` over an ellipse, each triangulated from
 its own jittered point set, so the true correspondence is "same (x, y)" and point-map
@@ -24,9 +24,9 @@ import time
 import numpy as np
 from scipy.spatial import Delaunay
 
-from mmbuild import fmaps as fm
-from mmbuild.functions import hks, wks
-from mmbuild.laplacian import eigenbasis
+from mmbuild.correspond import fmaps as fm
+from mmbuild.correspond.descriptors import hks, wks
+from mmbuild.geometry.laplacian import eigenbasis
 
 AX, AY = 70.0, 85.0
 

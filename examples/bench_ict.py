@@ -20,11 +20,9 @@ from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
-
-import ict  # noqa: E402  (tests/ict.py)
-from mmbuild.metrics import principal_angles  # noqa: E402
-from mmbuild.pipeline import BuildConfig, build  # noqa: E402
+from mmbuild.datasets import ict
+from mmbuild.datasets.metrics import principal_angles  # noqa: E402
+from mmbuild.build import BuildConfig, build  # noqa: E402
 
 
 def _fmt(a, n=5):
@@ -64,7 +62,7 @@ def main(argv=None):
     with tempfile.TemporaryDirectory() as tmp:
         root = args.out or Path(tmp)
         for flow in (False, True):
-            cfg = BuildConfig(size=args.size, template_spacing=args.size / 256, flow=flow)
+            cfg = BuildConfig.from_dict({"uv.size": args.size, "template.spacing": args.size / 256, "flow.enabled": flow})
             t0 = time.perf_counter()
             res = build(scans, root / ("tps_flow" if flow else "tps"), cfg, attributes=attrs)
             wall = time.perf_counter() - t0

@@ -10,7 +10,7 @@ Rows:
 
 * **all landmarked** — every scan has its 68 landmarks;
 * **one landmarked** — only the first scan keeps its landmarks, the others get them from
-  functional maps (:mod:`mmbuild.correspond`);
+  functional maps (:mod:`mmbuild.correspond.transfer`);
 * **none** — no scan has landmarks: the reference shipped with the package is used.
 
 Columns: the model's correspondence spread (mean / 95th percentile over template vertices
@@ -35,17 +35,14 @@ from __future__ import annotations
 import argparse
 import json
 import logging
-import sys
 import tempfile
 import time
 from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
-
-import ict  # noqa: E402  (tests/ict.py: ICT-FaceKit scans with ground truth)
-from mmbuild.pipeline import BuildConfig, build  # noqa: E402
+from mmbuild.datasets import ict
+from mmbuild.build import BuildConfig, build  # noqa: E402
 
 
 def random_rigid(rng: np.random.Generator, *, max_deg: float = 20.0, max_shift: float = 50.0):
@@ -133,7 +130,7 @@ def run_build(scans, truths, root: Path, cfg: BuildConfig, keep: set):
 def correspond_only(scans, args):
     """Landmark transfer error (before any build) of the scans 1.. from scan 0, and from the
     shipped reference; seconds per scan."""
-    from mmbuild import correspond
+    from mmbuild.correspond import transfer as correspond
 
     ref = scans[0]
     rows = {}
@@ -166,7 +163,7 @@ def main():
     ap.add_argument("--stage", choices=("build", "correspond"), default="build")
     ap.add_argument("--rows", default="all,one,none")
     ap.add_argument("--kw", default="{}", help="JSON keyword arguments of transfer_landmarks (--stage correspond)")
-    ap.add_argument("--config", default="{}", help="JSON BuildConfig fields")
+    ap.add_argument("--config", default="{}", help="JSON BuildConfig options, e.g. {\"flow.rounds\": 1}")
     ap.add_argument("--out", type=Path, default=None)
     ap.add_argument("-v", action="store_true", help="log the library's info messages")
     args = ap.parse_args()
@@ -184,7 +181,7 @@ def main():
           f"{', '.join(str(m.n_vertices) for m in scans)}")
     if args.stage == "correspond":
         return correspond_only(scans, args)
-    cfg = BuildConfig(size=size, template_spacing=size / 256, **json.loads(args.config))
+    cfg = BuildConfig.from_dict({"uv.size": size, "template.spacing": size / 256, **json.loads(args.config)})
     rows = [r.strip() for r in args.rows.split(",")]
     plan = {"all": ("all landmarked", set(range(n))), "one": ("one landmarked", {0}), "none": ("none", set())}
     if args.person:
@@ -196,7 +193,7 @@ def main():
         root = args.out or Path(tmp)
         for r in rows:
             label, keep = plan[r]
-            c = BuildConfig(**{**cfg.to_dict(), "feature_matches": True}) if r == "fm" else cfg
+            c = cfg.replace({"align.feature_matches": True}) if r == "fm" else cfg
             try:
                 results[label] = run_build(scans, truths, root / r, c, keep)
             except Exception as exc:  # a row that cannot be built is reported, not fatal

@@ -13,7 +13,6 @@ Usage: python examples/bench_unlandmarked_build.py [--size 512] [--vertices 8000
 """
 
 import argparse
-import sys
 import tempfile
 import time
 from pathlib import Path
@@ -21,10 +20,10 @@ from pathlib import Path
 import numpy as np
 from scipy.spatial import cKDTree
 
-from mmbuild import synth
-from mmbuild.correspond import transfer_landmarks
-from mmbuild.metrics import synth_correspondence_error
-from mmbuild.pipeline import BuildConfig, build
+from mmbuild.datasets import synth
+from mmbuild.correspond.transfer import transfer_landmarks
+from mmbuild.datasets.metrics import synth_correspondence_error
+from mmbuild.build import BuildConfig, build
 
 
 def main():
@@ -39,7 +38,7 @@ def main():
         return ict_builds(args)
     faces = synth.make_database(11, seed=args.seed, n_vertices=args.vertices, pose="random", atlas="shuffled")
     truth = [{"gt_s": f.st[:, 0], "gt_t": f.st[:, 1]} for f in faces]
-    cfg = BuildConfig(size=args.size, template_spacing=args.size / 256)
+    cfg = BuildConfig.from_dict({"uv.size": args.size, "template.spacing": args.size / 256})
     with tempfile.TemporaryDirectory() as tmp:
         root = args.out or Path(tmp)
         errs, near = {}, {}
@@ -78,8 +77,7 @@ def main():
 
 
 def ict_builds(args):
-    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
-    import ict  # tests/ict.py
+    from mmbuild.datasets import ict
 
     if not ict.DEFAULT.is_file():
         print(f"ICT-FaceKit data not found at {ict.DEFAULT} (see ../shared/data/README.md); skipped")
@@ -88,7 +86,7 @@ def ict_builds(args):
     scans, truths = ict.make_ict_database(data, 11, seed=args.seed, identity_scale=1.5, n_vertices=15000,
                                           texture_size=min(args.size, 2048))
     attrs = [t.attributes() for t in truths]
-    cfg = BuildConfig(size=args.size, template_spacing=args.size / 256)
+    cfg = BuildConfig.from_dict({"uv.size": args.size, "template.spacing": args.size / 256})
     out = {}
     with tempfile.TemporaryDirectory() as tmp:
         root = args.out or Path(tmp)

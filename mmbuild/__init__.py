@@ -6,7 +6,8 @@ correspondence (``tps``, ``flow``) -> ``resample`` -> ``model`` -> ``export``.
 
 import logging
 
-from mmbuild.mesh import InputError, MmbuildError, TexturedMesh
+from mmbuild.errors import InputError, MmbuildError
+from mmbuild.mesh import TexturedMesh
 
 __version__ = "0.1.0"
 __all__ = ["InputError", "MmbuildError", "TexturedMesh", "__version__"]

@@ -41,10 +41,11 @@ def _build_child(scans_dir, out, size, queue):
     """Run one build in a fresh process and report its stage timings and peak memory."""
     import resource
 
-    from mmbuild.pipeline import BuildConfig, build, discover_scans
+    from mmbuild.build import BuildConfig, build
+    from mmbuild.io.scans import discover_scans
 
     t = time.perf_counter()
-    res = build(discover_scans(scans_dir), out, BuildConfig(size=size, template_spacing=size / 256))
+    res = build(discover_scans(scans_dir), out, BuildConfig.from_dict({"uv.size": size, "template.spacing": size / 256}))
     queue.put({"total": time.perf_counter() - t, "timings": res.timings,
                "peak_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0,
                "n_vertices": res.template.n_vertices})
@@ -52,16 +53,16 @@ def _build_child(scans_dir, out, size, queue):
 
 def _alignment_rows(rows, base, size, repeats):
     """Per-scan TPS, flow, warp and resampling on two synthetic faces' UV images."""
-    from mmbuild.align import flow_feature, landmark_pixels, tps_map, warp_with_map
-    from mmbuild.flow import compose_maps, estimate_flow
-    from mmbuild.functions import curvatures
-    from mmbuild.pipeline import BuildConfig, reference_layout
-    from mmbuild.resample import grid_template, resample
-    from mmbuild.synth import make_face
-    from mmbuild.uvmap import unwrap_scan
+    from mmbuild.align.groupwise import flow_feature, landmark_pixels, tps_map, warp_with_map
+    from mmbuild.align.flow import compose_maps, estimate_flow
+    from mmbuild.geometry.curvature import curvatures
+    from mmbuild.build import BuildConfig, reference_layout
+    from mmbuild.uv.resample import grid_template, resample
+    from mmbuild.datasets.synth.faces import make_face
+    from mmbuild.uv.scan import unwrap_scan
 
-    cfg = BuildConfig(size=size)
-    layout = reference_layout(cfg.projection)
+    cfg = BuildConfig.from_dict({"uv.size": size})
+    layout = reference_layout(cfg.uv.projection)
     ims, pxs = [], []
     for seed in (21, 22):
         f = make_face(identity=np.random.default_rng(seed).standard_normal(10), n_vertices=30000,
@@ -74,7 +75,7 @@ def _alignment_rows(rows, base, size, repeats):
     _row(rows, "TPS fit + dense map (68 points, stride 8)", 30000, size,
          _median_time(lambda: tps_map(pxs[1], ref, (size, size)), repeats), base)
     m = tps_map(pxs[1], ref, (size, size))
-    feats = [flow_feature(i.texture, i.normals, channels=cfg.flow_channels,
+    feats = [flow_feature(i.texture, i.normals, channels=cfg.flow.channels,
                           curvature=i.extras["_mean_curvature"]) for i in ims]
     w0, m0 = warp_with_map(feats[0], ims[0].mask, tps_map(pxs[0], ref, (size, size)))
     w1, m1 = warp_with_map(feats[1], ims[1].mask, m)
@@ -82,11 +83,11 @@ def _alignment_rows(rows, base, size, repeats):
          _median_time(lambda: warp_with_map(feats[1], ims[1].mask, m), repeats), base)
     import cv2
 
-    fs = max(16, int(size * cfg.flow_scale))
+    fs = max(16, int(size * cfg.flow.scale))
     small = lambda a: cv2.resize(np.nan_to_num(a), (fs, fs), interpolation=cv2.INTER_AREA)  # noqa: E731
     smask = lambda a: cv2.resize(a.astype(np.uint8), (fs, fs), interpolation=cv2.INTER_NEAREST) > 0  # noqa: E731
-    kw = {"method": cfg.flow_method, "preset": cfg.flow_preset, "max_flow_px": cfg.flow_max * fs,
-          "smooth": cfg.flow_smooth * fs}
+    kw = {"method": cfg.flow.method, "preset": cfg.flow.preset, "max_flow_px": cfg.flow.max * fs,
+          "smooth": cfg.flow.smooth * fs}
     _row(rows, f"flow per scan per round (at {fs}x{fs})", 30000, size,
          _median_time(lambda: estimate_flow(small(w0), small(w1), mask=smask(m0), source_mask=smask(m1), **kw),
                       repeats), base)
@@ -102,9 +103,12 @@ def _alignment_rows(rows, base, size, repeats):
 
 def _correspond_rows(rows, base, n_vertices, repeats):
     """Functional-map stages on two synthetic faces (and pyFM's, when it is installed)."""
-    from mmbuild.correspond import spectrum, transfer_landmarks
-    from mmbuild.fmaps import descriptor_coefficients, groupwise_maps, p2p_from_fmap, pairwise_map, zoomout
-    from mmbuild.synth import make_database
+    from mmbuild.correspond.transfer import spectrum, transfer_landmarks
+    from mmbuild.correspond.fmaps.pairwise import descriptor_coefficients, pairwise_map
+    from mmbuild.correspond.fmaps.groupwise import groupwise_maps
+    from mmbuild.correspond.fmaps.pointmaps import p2p_from_fmap
+    from mmbuild.correspond.fmaps.refine import zoomout
+    from mmbuild.datasets.synth.faces import make_database
 
     faces = make_database(2, seed=5, n_vertices=n_vertices, pose="random", atlas="shuffled")
     meshes = [f.mesh for f in faces]
@@ -180,11 +184,11 @@ def run_bench(*, quick: bool = False, sizes=None, vertices=None, repeats: int | 
     """
     from mmbuild.io import load_mesh, save_mesh_obj, write_image
     from mmbuild.mesh import vertex_normals
-    from mmbuild.placement import place
-    from mmbuild.rasterise import UVRasteriser, create_context, interpolate, sample_texture
-    from mmbuild.synth import make_face
-    from mmbuild.unwrap import auto_layout, unwrap
-    from mmbuild.uvmap import save_uv_images, unwrap_scan
+    from mmbuild.uv.placement import place
+    from mmbuild.uv.rasterise import UVRasteriser, create_context, interpolate, sample_texture
+    from mmbuild.datasets.synth.faces import make_face
+    from mmbuild.uv.layout import auto_layout, unwrap
+    from mmbuild.uv.scan import save_uv_images, unwrap_scan
 
     sizes = sizes or ([256] if quick else [1024, 2048])
     vertices = vertices or ([8000] if quick else [50000, 200000])
@@ -254,7 +258,7 @@ def run_bench(*, quick: bool = False, sizes=None, vertices=None, repeats: int | 
     if builds:
         import multiprocessing as mp
 
-        from mmbuild.datasets import write_synthetic
+        from mmbuild.datasets.folders import write_synthetic
 
         with tempfile.TemporaryDirectory() as tmp:
             tmp = Path(tmp)

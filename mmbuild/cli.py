@@ -18,7 +18,7 @@ import time
 from pathlib import Path
 
 from mmbuild.io.files import write_failed
-from mmbuild.mesh import InputError
+from mmbuild.errors import InputError
 
 log = logging.getLogger("mmbuild.cli")
 
@@ -33,7 +33,7 @@ def output_folder(path) -> Path:
     """Create (if needed) and return a writable output folder, or raise an InputError naming it."""
     import os
 
-    from mmbuild.mesh import InputError
+    from mmbuild.errors import InputError
 
     out = Path(path)
     if out.exists() and not out.is_dir():
@@ -66,12 +66,12 @@ def mesh_paths(paths) -> list:
 def unwrap_files(paths, out, *, projection="cylindrical", size=1024, orientation="auto",
                  texture=None, flip_v=None, allow_outside=False, quiet=False) -> tuple[list, list]:
     """Unwrap scan files into ``out``; returns (written json paths, failures)."""
-    from mmbuild.checks import check_scan
+    from mmbuild.io.checks import check_scan
     from mmbuild.io import load_mesh
-    from mmbuild.pipeline import SCAN_FAULTS
-    from mmbuild.rasterise import UVRasteriser
-    from mmbuild.scans import find_texture
-    from mmbuild.uvmap import save_uv_images, unwrap_scan
+    from mmbuild.errors import SCAN_FAULTS
+    from mmbuild.uv.rasterise import UVRasteriser
+    from mmbuild.io.scans import find_texture
+    from mmbuild.uv.scan import save_uv_images, unwrap_scan
 
     out = output_folder(out)
     done, failed = [], []
@@ -97,7 +97,7 @@ def unwrap_files(paths, out, *, projection="cylindrical", size=1024, orientation
 
 
 def _cmd_unwrap(args) -> int:
-    from mmbuild.mesh import InputError
+    from mmbuild.errors import InputError
 
     paths = mesh_paths(args.scans)
     if not paths:
@@ -111,7 +111,7 @@ def _cmd_unwrap(args) -> int:
 
 
 def _cmd_synth(args) -> int:
-    from mmbuild.datasets import write_synthetic
+    from mmbuild.datasets.folders import write_synthetic
 
     output_folder(args.output)
     paths = write_synthetic(args.output, n=args.n, n_vertices=args.vertices, seed=args.seed,
@@ -122,14 +122,15 @@ def _cmd_synth(args) -> int:
 
 def _cmd_demo(args) -> int:
     """Synthetic textured, landmarked scans on disk -> the whole build -> model files."""
-    from mmbuild.pipeline import BuildConfig, build, discover_scans
+    from mmbuild.build import BuildConfig, build
+    from mmbuild.io.scans import discover_scans
 
-    from mmbuild.datasets import write_synthetic
+    from mmbuild.datasets.folders import write_synthetic
 
     out = output_folder(args.output)
     t0 = time.perf_counter()
     write_synthetic(out / "scans", n=args.n, n_vertices=args.vertices, seed=args.seed, quiet=args.quiet)
-    cfg = BuildConfig(size=args.size, template_spacing=args.size / 256)
+    cfg = BuildConfig.from_dict({"uv.size": args.size, "template.spacing": args.size / 256})
     res = build(discover_scans(out / "scans"), out / "model", cfg, progress=not args.quiet)
     print(f"demo: {args.n} synthetic scans in {out / 'scans'} -> model in {out / 'model'} "
           f"({time.perf_counter() - t0:.1f} s)")
@@ -141,7 +142,7 @@ def _build_config(args):
     """Resolve the build configuration: defaults < TOML file < command-line flags."""
     import tomllib
 
-    from mmbuild.pipeline import BuildConfig
+    from mmbuild.build import BuildConfig
 
     opts = {}
     if args.config is not None:
@@ -155,16 +156,17 @@ def _build_config(args):
             raise InputError(args.config, "is not a UTF-8 text file") from None
         except tomllib.TOMLDecodeError as exc:
             raise InputError(args.config, f"is not valid TOML ({exc})") from None
-        opts = opts.get("build", opts)
-        if not isinstance(opts, dict):
-            raise InputError(args.config, "[build] must be a table of options")
-    for key in ("projection", "size", "flow_rounds", "template_spacing", "n_components", "variance_fraction",
-                "template", "feature_matches", "units", "allow_outside_paths"):
-        val = getattr(args, key, None)
+    flags = {"projection": "uv.projection", "size": "uv.size", "flow_rounds": "flow.rounds",
+             "template_spacing": "template.spacing", "n_components": "model.n_components",
+             "variance_fraction": "model.variance_fraction", "template": "template.mesh",
+             "feature_matches": "align.feature_matches", "units": "input.units",
+             "allow_outside_paths": "input.allow_outside_paths"}
+    for flag, key in flags.items():
+        val = getattr(args, flag, None)
         if val is not None:
             opts[key] = val
     if args.no_flow:
-        opts["flow"] = False
+        opts["flow.enabled"] = False
     return BuildConfig.from_dict(opts, source=args.config or "command line")
 
 
@@ -180,7 +182,8 @@ def _report_build(res, out: Path) -> None:
 
 
 def _cmd_build(args) -> int:
-    from mmbuild.pipeline import build, discover_scans
+    from mmbuild.build import build
+    from mmbuild.io.scans import discover_scans
 
     cfg = _build_config(args)  # a bad option is refused before any scan is read
     out = output_folder(args.output)
@@ -191,11 +194,12 @@ def _cmd_build(args) -> int:
 
 def _cmd_correspond(args) -> int:
     """Functional maps from the first landmarked scan to every scan without landmarks."""
-    from mmbuild.checks import check_scan
-    from mmbuild.correspond import spectrum, transfer_landmarks
+    from mmbuild.io.checks import check_scan
+    from mmbuild.correspond.transfer import spectrum, transfer_landmarks
     from mmbuild.io import save_landmarks, save_npy
-    from mmbuild.pipeline import SCAN_FAULTS, discover_scans
-    from mmbuild.scans import has_landmarks, load_source
+    from mmbuild.errors import SCAN_FAULTS
+    from mmbuild.io.scans import discover_scans
+    from mmbuild.io.scans import has_landmarks, load_source
 
     scans = discover_scans(args.scans_dir)
     out = output_folder(args.output)
@@ -263,12 +267,12 @@ def _cmd_fit(args) -> int:
     """Fit a built model to new landmarked scans."""
     import numpy as np
 
-    from mmbuild.checks import check_scan
-    from mmbuild.export import load_statismo
-    from mmbuild.fit import fit_scan, load_reference
+    from mmbuild.io.checks import check_scan
+    from mmbuild.model.export import load_statismo
+    from mmbuild.model.fit import fit_scan, load_reference
     from mmbuild.io import load_mesh, save_json, save_mesh_ply
-    from mmbuild.pipeline import SCAN_FAULTS
-    from mmbuild.rasterise import UVRasteriser
+    from mmbuild.errors import SCAN_FAULTS
+    from mmbuild.uv.rasterise import UVRasteriser
 
     model_dir = Path(args.model_dir)
     if not model_dir.is_dir():
@@ -301,7 +305,7 @@ def _cmd_fit(args) -> int:
 
 def _cmd_evaluate(args) -> int:
     """Compactness, generalisation and specificity of a built model -> metrics.json."""
-    from mmbuild.evaluate import evaluate_build
+    from mmbuild.model.evaluate import evaluate_build
     from mmbuild.io import save_json
 
     m = evaluate_build(args.model_dir, max_components=args.max_components, n_samples=args.samples)
@@ -331,7 +335,7 @@ def _write_result(out: Path, stem: str, vertices, faces, colors, rast) -> None:
     import numpy as np
 
     from mmbuild.io import save_mesh_ply, write_image
-    from mmbuild.render import render_mesh
+    from mmbuild.uv.render import render_mesh
 
     cols = None if colors is None else np.clip(colors, 0.0, 1.0)
     save_mesh_ply(out / f"{stem}.ply", vertices, faces, colors=cols)
@@ -340,8 +344,8 @@ def _write_result(out: Path, stem: str, vertices, faces, colors, rast) -> None:
 
 def _cmd_morph(args) -> int:
     """Shape + texture interpolation (and exaggeration) between two registered meshes."""
-    from mmbuild.morph import morph
-    from mmbuild.rasterise import UVRasteriser
+    from mmbuild.model.morph import morph
+    from mmbuild.uv.rasterise import UVRasteriser
 
     a, b = _load_registered(args.a), _load_registered(args.b)
     if a.n_vertices != b.n_vertices:
@@ -359,8 +363,8 @@ def _cmd_morph(args) -> int:
 
 def _cmd_transfer(args) -> int:
     """Texture transfer: each destination's geometry with the source's colours."""
-    from mmbuild.morph import transfer_colors
-    from mmbuild.rasterise import UVRasteriser
+    from mmbuild.model.morph import transfer_colors
+    from mmbuild.uv.rasterise import UVRasteriser
 
     src = _load_registered(args.src)
     out = output_folder(args.output)
@@ -377,7 +381,7 @@ def _cmd_export(args) -> int:
     """A built model in another format."""
     import numpy as np
 
-    from mmbuild.export import load_statismo, save_component_meshes, save_eos, save_npz, save_statismo
+    from mmbuild.model.export import load_statismo, save_component_meshes, save_eos, save_npz, save_statismo
 
     model_dir = Path(args.model_dir)
     model = load_statismo(model_dir / "model.h5")
@@ -495,7 +499,7 @@ def build_parser() -> argparse.ArgumentParser:
     bd = command("build", "a folder of textured scans (landmarked or not) -> morphable model")
     bd.add_argument("scans_dir", type=Path, help="folder of scans with sidecars, or with a scans.csv manifest")
     bd.add_argument("-o", "--output", type=Path, required=True, help="output folder")
-    bd.add_argument("--config", type=Path, default=None, help="TOML file with any BuildConfig option")
+    bd.add_argument("--config", type=Path, default=None, help="TOML file of BuildConfig sections ([uv], [flow], ...)")
     bd.add_argument("--projection", choices=("cylindrical", "spherical"), default=None,
                     help="unwrapping projection (default: cylindrical)")
     bd.add_argument("--size", type=size, default=None, help="UV image size (default: 1024)")
@@ -610,7 +614,7 @@ def main(argv=None) -> int:
     except KeyboardInterrupt:
         return 130
     except Exception as exc:  # noqa: BLE001 - a CLI reports, it does not trace back
-        from mmbuild.mesh import MmbuildError
+        from mmbuild.errors import MmbuildError
 
         if args.verbose >= 2:
             raise

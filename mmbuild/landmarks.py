@@ -83,7 +83,7 @@ def _mirror() -> np.ndarray:
 MIRROR_68 = _mirror()
 
 # The subject's right half and the midline of the canonical configuration (mm): the
-# landmarks of the mean face of mmbuild.synth, ``evaluate(LANDMARK_ST)`` rounded to 0.01
+# landmarks of the mean face of mmbuild.datasets.synth, ``evaluate(LANDMARK_ST)`` rounded to 0.01
 # mm (the rows with x <= 0); the left half is their mirror image. Regenerate these rows
 # whenever the synthetic mean face changes (tests/test_synth.py checks the agreement).
 # --- generated: canonical-68 ---
@@ -157,7 +157,7 @@ def canonical_68() -> np.ndarray:
     contour's ends (0, 16) 145 mm and its points 4 and 12 (near the jaw angles) 111 mm;
     the nose tip (30) is the most forward point, the contour (0-16) wraps back round the
     cheeks to z ~ 0 beside the ears. It is the landmark set of the mean face of
-    :mod:`mmbuild.synth` (``evaluate(LANDMARK_ST)``), rounded to 0.01 mm; a similarity
+    :mod:`mmbuild.datasets.synth` (``evaluate(LANDMARK_ST)``), rounded to 0.01 mm; a similarity
     Procrustes fit to the ICT-FaceKit neutral face's 68 landmarks leaves 3.1 mm RMS.
 
     Returns

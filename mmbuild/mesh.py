@@ -11,40 +11,12 @@ their origin at the bottom-left of the texture image with ``v`` pointing up
 from __future__ import annotations
 
 import dataclasses
-from dataclasses import dataclass, field
-
 import numpy as np
 
-__all__ = [
-    "MmbuildError",
-    "InputError",
-    "TexturedMesh",
-    "check_mesh",
-    "vertex_normals",
-    "face_normals",
-]
+from dataclasses import dataclass, field
+from mmbuild.errors import InputError
 
-
-class MmbuildError(Exception):
-    """Base class of every error mmbuild raises on purpose."""
-
-
-class InputError(MmbuildError, ValueError):
-    """A user file or argument is unusable.
-
-    Parameters
-    ----------
-    source : str or path-like
-        The file (or argument name) at fault.
-    problem : str
-        What is wrong with it, in words a user can act on.
-    """
-
-    def __init__(self, source, problem: str):
-        self.source = str(source)
-        # one line: a library's multi-line message is joined
-        self.problem = "; ".join(ln.strip() for ln in str(problem).splitlines() if ln.strip())
-        super().__init__(f"{self.source}: {self.problem}")
+__all__ = ['TexturedMesh', 'check_mesh', 'vertex_normals', 'face_normals']
 
 
 @dataclass(frozen=True, eq=False)

@@ -11,7 +11,7 @@ DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
 @pytest.fixture(scope="session")
 def gl_rasteriser():
     """One real moderngl rasteriser (headless EGL) shared by the session."""
-    from mmbuild.rasterise import UVRasteriser
+    from mmbuild.uv.rasterise import UVRasteriser
 
     r = UVRasteriser()
     yield r

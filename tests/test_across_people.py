@@ -2,18 +2,21 @@
 validation (the alignment pieces are tested in test_align.py / test_tps.py, the whole
 benchmark is examples/bench_across_people.py)."""
 
+import re
+
 import numpy as np
 import pytest
 
-from mmbuild.mesh import InputError
-from mmbuild.pipeline import BuildConfig, _face_region, reference_layout
+from mmbuild.errors import InputError
+from mmbuild.build import BuildConfig, reference_layout
+from mmbuild.build.template import face_region
 
 
 def _reference_landmarks(size=256):
-    from mmbuild.align import landmark_pixels
+    from mmbuild.align.groupwise import landmark_pixels
     from mmbuild.landmarks import canonical_68
     from mmbuild.mesh import TexturedMesh
-    from mmbuild.placement import place
+    from mmbuild.uv.placement import place
 
     layout = reference_layout("cylindrical")
     lm = canonical_68()
@@ -27,9 +30,9 @@ def test_template_regions_are_nested_and_keep_out_what_they_say():
     covered = np.ones((size, size), bool)
     facing = np.ones((size, size), bool)
     facing[:, :20] = False  # a strip at the side seen end-on
-    face = _face_region(covered, lm, "face")
-    shared = _face_region(covered, lm, "shared", facing=facing)
-    full = _face_region(covered, lm, "all", facing=facing)
+    face = face_region(covered, lm, "face")
+    shared = face_region(covered, lm, "shared", facing=facing)
+    full = face_region(covered, lm, "all", facing=facing)
     assert (face <= full).all() and (shared <= full).all()
     assert shared.sum() > 1.3 * face.sum()  # forehead, temples, sides beyond the landmark hull
     assert not full[:, :20].any()  # end-on surface beyond the hull is left out
@@ -40,19 +43,19 @@ def test_template_regions_are_nested_and_keep_out_what_they_say():
     c2 = covered.copy()
     mouth = lm[60:68].mean(0).astype(int)
     c2[mouth[1] - 3: mouth[1] + 3, mouth[0] - 8: mouth[0] + 8] = False
-    assert not _face_region(c2, lm, "shared", facing=facing)[mouth[1], mouth[0]]
+    assert not face_region(c2, lm, "shared", facing=facing)[mouth[1], mouth[0]]
 
 
-@pytest.mark.parametrize("option, value", [("template_region", "head"), ("landmark_noise", "on"),
-                                           ("landmark_consensus_passes", -1), ("flow_skin_check", "yes"),
-                                           ("landmark_flow_error", 0.0)])
+@pytest.mark.parametrize("option, value", [("template.region", "head"), ("align.landmark_noise", "on"),
+                                           ("align.consensus_passes", -1), ("flow.skin_check", "yes"),
+                                           ("align.landmark_flow_error", 0.0)])
 def test_new_options_are_validated(option, value):
-    with pytest.raises(InputError, match=option):
-        BuildConfig(**{option: value})
+    with pytest.raises(InputError, match=re.escape(option)):
+        BuildConfig.from_dict({option: value})
 
 
 def test_alignment_options_change_the_alignment_key_and_the_region_does_not():
     base = BuildConfig()
-    for k, v in (("landmark_noise", "off"), ("flow_skin_check", False), ("landmark_consensus_passes", 1)):
-        assert BuildConfig(**{k: v}).align_key() != base.align_key()
-    assert BuildConfig(template_region="face").align_key() == base.align_key()
+    for k, v in (("align.landmark_noise", "off"), ("flow.skin_check", False), ("align.consensus_passes", 1)):
+        assert BuildConfig.from_dict({k: v}).align_key() != base.align_key()
+    assert BuildConfig.from_dict({"template.region": "face"}).align_key() == base.align_key()

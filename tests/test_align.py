@@ -1,12 +1,12 @@
-"""UV alignment pieces (mmbuild.align): map sampling, TPS with feature control points,
+"""UV alignment pieces (mmbuild.align.groupwise): map sampling, TPS with feature control points,
 groupwise flow onto the landmarked scans."""
 
 import cv2
 import numpy as np
 import pytest
 
-from mmbuild.align import feature_control_points, groupwise_flow, map_points, tps_map
-from mmbuild.tps import identity_map
+from mmbuild.align.groupwise import feature_control_points, groupwise_flow, map_points, tps_map
+from mmbuild.align.warps import identity_map
 
 
 def affine_map(size, A, t):
@@ -111,7 +111,7 @@ def test_groupwise_flow_target_scans_are_checked():
 
 
 def test_anchor_strength_removes_that_fraction_of_the_landmark_residual():
-    from mmbuild.align import anchor_map
+    from mmbuild.align.groupwise import anchor_map
 
     size = (96, 96)
     ref = np.random.default_rng(2).uniform(15, 80, (10, 2))
@@ -124,7 +124,7 @@ def test_anchor_strength_removes_that_fraction_of_the_landmark_residual():
 
 
 def test_landmark_noise_is_estimated_from_the_layouts_roughness():
-    from mmbuild.align import estimate_landmark_noise
+    from mmbuild.align.groupwise import estimate_landmark_noise
 
     rng = np.random.default_rng(5)
     ref = rng.uniform(100, 400, (68, 2))
@@ -140,10 +140,10 @@ def test_landmark_noise_is_estimated_from_the_layouts_roughness():
 
 def _one_person(n=5, size=256, seed=0):
     """UV images of scans of one synthetic person (same skin), and their true landmark pixels."""
-    from mmbuild import synth
-    from mmbuild.align import flow_feature, landmark_pixels
-    from mmbuild.pipeline import reference_layout
-    from mmbuild.uvmap import unwrap_scan
+    from mmbuild.datasets import synth
+    from mmbuild.align.groupwise import flow_feature, landmark_pixels
+    from mmbuild.build import reference_layout
+    from mmbuild.uv.scan import unwrap_scan
 
     layout = reference_layout("cylindrical")
     rng = np.random.default_rng(seed)
@@ -167,7 +167,7 @@ def _landmark_spread_mm(est, truth, ppm):
 def test_consensus_re_estimation_reduces_injected_landmark_noise_on_one_person():
     """Scans of one synthetic person with 2 mm RMS landmark noise: fusing the landmarks with
     where the group's aligned maps put them (texture flow) removes much of the noise."""
-    from mmbuild.align import align_scans, estimate_landmark_noise, pixels_per_mm
+    from mmbuild.align.groupwise import align_scans, estimate_landmark_noise, pixels_per_mm
 
     size = 256
     layout, feats, truth = _one_person(size=size)
@@ -189,7 +189,7 @@ def test_consensus_re_estimation_reduces_injected_landmark_noise_on_one_person()
 
 
 def test_local_residual_is_exact_at_the_landmarks_and_fades_away_from_them():
-    from mmbuild.align import local_residual
+    from mmbuild.align.groupwise import local_residual
 
     rng = np.random.default_rng(6)
     c = rng.uniform(60, 140, (30, 2))
@@ -203,7 +203,7 @@ def test_local_residual_is_exact_at_the_landmarks_and_fades_away_from_them():
 def test_smoothing_tps_with_local_residual_keeps_clean_landmarks():
     """Clean landmarks through the smoothing TPS + local residual (anchor strength ~1) land
     (nearly) where they were placed; noisy ones are smoothed."""
-    from mmbuild.align import LandmarkNoise, align_scans
+    from mmbuild.align.groupwise import LandmarkNoise, align_scans
 
     rng = np.random.default_rng(7)
     ref = rng.uniform(30, 130, (20, 2))

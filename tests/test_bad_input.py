@@ -18,7 +18,7 @@ import pytest
 
 from mmbuild.cli import main
 from mmbuild.io import save_landmarks, save_mesh_obj
-from mmbuild.synth import make_face
+from mmbuild.datasets.synth.faces import make_face
 
 N_VERTICES = 2500
 
@@ -367,7 +367,8 @@ def test_unwrap_skips_sidecars_matched_by_a_glob(tmp_path, good_meshes, capfd):
 def test_a_build_skips_exactly_the_bad_scans(corpus, good_meshes, tmp_path, capfd):
     """Every bad case in one folder beside 3 landmarked scans and 1 without landmarks (built
     through functional maps), plus scans in metres and ×1000 (units)."""
-    from mmbuild.pipeline import BuildConfig, build, discover_scans
+    from mmbuild.build import BuildConfig, build
+    from mmbuild.io.scans import discover_scans
 
     folder = tmp_path / "scans"
     folder.mkdir()
@@ -381,7 +382,7 @@ def test_a_build_skips_exactly_the_bad_scans(corpus, good_meshes, tmp_path, capf
     big = good_meshes[2].replace(vertices=good_meshes[2].vertices * 1000, landmarks=good_meshes[2].landmarks * 1000)
     _write_good(folder, "bad_units_x1000", big)
     res = build(discover_scans(folder), tmp_path / "out",
-                BuildConfig(size=128, template_spacing=2.0, flow_rounds=1, align_passes=1))
+                BuildConfig.from_dict({"uv.size": 128, "template.spacing": 2.0, "flow.rounds": 1, "align.passes": 1}))
     assert sorted(res.names) == ["good_0", "good_1", "good_2", "good_unlandmarked"]
     failed = json.loads((tmp_path / "out" / "failed.json").read_text())
     names = sorted(Path(f["scan"]).name.split(".")[0] for f in failed)
@@ -399,13 +400,13 @@ def test_a_build_skips_exactly_the_bad_scans(corpus, good_meshes, tmp_path, capf
 
 
 def test_units_auto_rescales_a_scan_in_metres(tmp_path, good_meshes):
-    from mmbuild.pipeline import BuildConfig, build
+    from mmbuild.build import BuildConfig, build
 
     metres = good_meshes[1].replace(vertices=good_meshes[1].vertices / 1000,
                                     landmarks=good_meshes[1].landmarks / 1000, name="metres")
-    cfg = BuildConfig(size=128, template_spacing=2.0, flow=False)
+    cfg = BuildConfig.from_dict({"uv.size": 128, "template.spacing": 2.0, "flow.enabled": False})
     scans = [good_meshes[0].replace(name="a"), metres, good_meshes[2].replace(name="c")]
-    res = build(scans, tmp_path / "auto", BuildConfig(**{**cfg.to_dict(), "units": "auto"}))
+    res = build(scans, tmp_path / "auto", cfg.replace({"input.units": "auto"}))
     ref = build([good_meshes[0].replace(name="a"), good_meshes[1].replace(name="metres"),
                  good_meshes[2].replace(name="c")], tmp_path / "mm", cfg)
     assert res.names == ["a", "metres", "c"] and not res.failed
@@ -414,7 +415,7 @@ def test_units_auto_rescales_a_scan_in_metres(tmp_path, good_meshes):
 
 
 def test_reversed_winding_is_detected_and_fixed(tmp_path, good_meshes, caplog):
-    from mmbuild.checks import check_scan, signed_volume
+    from mmbuild.io.checks import check_scan, signed_volume
 
     m = good_meshes[0]
     rev = m.replace(faces=m.faces[:, ::-1].copy(), faces_uv=m.faces_uv[:, ::-1].copy())
@@ -430,9 +431,12 @@ def test_bad_configuration_is_refused_before_any_scan_is_read(tmp_path, capfd):
     scans = tmp_path / "scans"
     scans.mkdir()
     (scans / "a.obj").write_text("garbage")
-    for text, key in (('size = "big"', "size"), ('flow_preset = "superfast"', "flow_preset"),
-                      ("flow = 3", "flow"), ("colour = 1", "colour"), ('flow_channels = ["sound"]', "flow_channels"),
-                      ("template_coverage = 1.5", "template_coverage"), ("n_components = 0", "n_components")):
+    for text, key in (('[uv]\nsize = "big"', "uv.size"), ('[flow]\npreset = "superfast"', "flow.preset"),
+                      ("[flow]\nenabled = 3", "flow.enabled"), ("[uv]\ncolour = 1", "'colour' in [uv]"),
+                      ("[sound]\nlevel = 1", "[sound]"), ('[flow]\nchannels = ["sound"]', "flow.channels"),
+                      ("[template]\ncoverage = 1.5", "template.coverage"),
+                      ("[model]\nn_components = 0", "model.n_components"),
+                      ("flow_rounds = 1", "'flow_rounds' is now 'flow.rounds'")):
         (tmp_path / "c.toml").write_text(text + "\n")
         rc = main(["build", str(scans), "-o", str(tmp_path / "out"), "--config", str(tmp_path / "c.toml"), "-q"])
         err = capfd.readouterr().err

@@ -3,10 +3,10 @@
 import numpy as np
 import pytest
 
-from mmbuild import synth
-from mmbuild.correspond import spectrum, transfer_landmarks
-from mmbuild.metrics import synth_correspondence_error
-from mmbuild.pipeline import BuildConfig, build
+from mmbuild.datasets import synth
+from mmbuild.correspond.transfer import spectrum, transfer_landmarks
+from mmbuild.datasets.metrics import synth_correspondence_error
+from mmbuild.build import BuildConfig, build
 
 
 @pytest.fixture(scope="module")
@@ -78,7 +78,7 @@ def test_build_with_one_landmarked_reference(tmp_path, gl_rasteriser):
     model's correspondence error stays near the fully landmarked build's."""
     faces = synth.make_database(11, seed=11, n_vertices=8000, pose="random", atlas="shuffled")
     truth = [{"gt_s": f.st[:, 0], "gt_t": f.st[:, 1]} for f in faces]
-    cfg = BuildConfig(size=512, template_spacing=2.0)
+    cfg = BuildConfig.from_dict({"uv.size": 512, "template.spacing": 2.0})
     out = {}
     for unl in (False, True):
         scans = [f.mesh.replace(name=f"f{i}", landmarks=f.mesh.landmarks if (i == 0 or not unl) else None)
@@ -101,7 +101,7 @@ def test_build_with_one_landmarked_reference(tmp_path, gl_rasteriser):
 
 
 def test_shipped_reference_is_a_landmarked_face():
-    from mmbuild.correspond import SHIPPED_REFERENCE_NAME, shipped_reference
+    from mmbuild.correspond.transfer import SHIPPED_REFERENCE_NAME, shipped_reference
 
     a, b = shipped_reference(), shipped_reference()
     assert a.name == SHIPPED_REFERENCE_NAME and a.landmarks.shape == (68, 3) and a.has_texture
@@ -117,12 +117,12 @@ def test_build_without_any_landmarks(tmp_path, gl_rasteriser, caplog):
 
     faces = synth.make_database(8, seed=5, n_vertices=7000, pose="random", atlas="shuffled")
     truth = [{"gt_s": f.st[:, 0], "gt_t": f.st[:, 1]} for f in faces]
-    cfg = BuildConfig(size=512, template_spacing=2.0)
+    cfg = BuildConfig.from_dict({"uv.size": 512, "template.spacing": 2.0})
     out = {}
     for none in (False, True):
         scans = [f.mesh.replace(name=f"f{i}", landmarks=None if none else f.mesh.landmarks)
                  for i, f in enumerate(faces)]
-        with caplog.at_level(logging.INFO, logger="mmbuild.pipeline"):
+        with caplog.at_level(logging.INFO, logger="mmbuild.build"):
             res = build(scans, tmp_path / f"n{none}", cfg, attributes=truth, rasteriser=gl_rasteriser)
         assert len(res.names) == len(faces) and not res.failed
         out[none] = _gt_error(res)
@@ -149,8 +149,8 @@ def test_feature_matches_sharpen_a_build_of_one_person(tmp_path, gl_rasteriser, 
     for name, unl, fm in (("landmarked", False, False), ("fmaps", True, False), ("fmaps+matches", True, True)):
         scans = [f.mesh.replace(name=f"e{i}", landmarks=f.mesh.landmarks if (i == 0 or not unl) else None)
                  for i, f in enumerate(faces)]
-        cfg = BuildConfig(size=512, template_spacing=2.0, feature_matches=fm)
-        with caplog.at_level(logging.INFO, logger="mmbuild.pipeline"):
+        cfg = BuildConfig.from_dict({"uv.size": 512, "template.spacing": 2.0, "align.feature_matches": fm})
+        with caplog.at_level(logging.INFO, logger="mmbuild.build"):
             res = build(scans, tmp_path / name, cfg, attributes=truth, rasteriser=gl_rasteriser)
         assert not res.failed
         err[name] = _gt_error(res).mean
@@ -181,7 +181,7 @@ def test_cli_build_with_feature_matches_from_files(tmp_path, caplog):
         save_mesh_obj(scans / f"e{i}.obj", f.mesh.replace(landmarks=None))
         if i == 0:
             save_landmarks(scans / "e0.ljson", f.mesh.landmarks)
-    with caplog.at_level(logging.INFO, logger="mmbuild.pipeline"):
+    with caplog.at_level(logging.INFO, logger="mmbuild.build"):
         rc = main(["build", str(scans), "-o", str(tmp_path / "out"), "--size", "256", "--feature-matches"])
     assert rc == 0 and (tmp_path / "out" / "model.h5").is_file()
     assert not (tmp_path / "out" / "failed.json").exists()

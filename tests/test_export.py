@@ -1,4 +1,4 @@
-"""Tests of mmbuild.export: statismo / BFM HDF5, npz and PLY writers.
+"""Tests of mmbuild.model.export: statismo / BFM HDF5, npz and PLY writers.
 
 The HDF5 layout is checked with plain h5py, independently of the loader.
 """
@@ -12,15 +12,9 @@ from meshes import grid_faces
 import pytest
 import trimesh
 
-from mmbuild.export import (
-    load_npz,
-    load_statismo,
-    save_component_meshes,
-    save_npz,
-    save_statismo,
-)
-from mmbuild.mesh import InputError
-from mmbuild.model import Model, build_model
+from mmbuild.model.export import load_npz, load_statismo, save_component_meshes, save_npz, save_statismo
+from mmbuild.errors import InputError
+from mmbuild.model.model import Model, build_model
 
 
 def _grid(nx=12, ny=9):
@@ -91,7 +85,7 @@ def test_statismo_layout_read_with_plain_h5py(tmp_path, model):
             assert np.array_equal(rep["cells"][()], model.faces.T)
             info = g["modelinfo"]
             assert "build-time" in info and info["scores"].shape == (1, 1)
-            assert _text(info["modelBuilder-0/builderName"]) == "mmbuild.model.build_model"
+            assert _text(info["modelBuilder-0/builderName"]) == "mmbuild.model.model.build_model"
             assert _text(info["modelBuilder-0/dataInfo/dataset"]) == "synthetic grid"
             assert "parameters" in info["modelBuilder-0"]
         assert f["shape/representer"].attrs["name"] == b"gravis::MeshShapeRepresenter"

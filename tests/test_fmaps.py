@@ -1,4 +1,4 @@
-"""Functional maps (mmbuild.fmaps) on synthetic face-like height fields with known correspondence.
+"""Functional maps (mmbuild.correspond.fmaps) on synthetic face-like height fields with known correspondence.
 
 Every test surface is ``z = h(x, y)`` over the same ellipse, triangulated from a fresh
 jittered point set (scipy Delaunay), so two meshes of it have different vertices and
@@ -11,10 +11,10 @@ import pytest
 from scipy.spatial import Delaunay
 from sklearn.neighbors import KDTree
 
-from mmbuild import fmaps as fm
-from mmbuild.functions import hks, wks
-from mmbuild.laplacian import eigenbasis
-from mmbuild.mesh import InputError
+from mmbuild.correspond import fmaps as fm
+from mmbuild.correspond.descriptors import hks, wks
+from mmbuild.geometry.laplacian import eigenbasis
+from mmbuild.errors import InputError
 
 AX, AY = 70.0, 85.0          # half axes of the face ellipse (mm)
 K_BASIS = 60

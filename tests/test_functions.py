@@ -7,12 +7,25 @@ import trimesh
 from scipy.spatial import Delaunay, cKDTree
 
 from meshes import cylinder
-from mmbuild.functions import (HeatGeodesics, boundary_distance, boundary_loops, candidate_functions,
-                               curvatures, eye_white_mask, heat_geodesic, hks, landmark_distances, log_abs,
-                               mask_distance, nearest_vertices, non_skin_mask, normalise_columns,
-                               texture_edges_distance, texture_ica, vertex_texture, wks)
-from mmbuild.laplacian import eigenbasis
-from mmbuild.mesh import InputError, TexturedMesh
+from mmbuild.geometry.geodesics import (HeatGeodesics,
+    boundary_distance,
+    heat_geodesic,
+    landmark_distances,
+    mask_distance)
+from mmbuild.geometry.topology import boundary_loops, nearest_vertices
+from mmbuild.correspond.descriptors import (candidate_functions,
+    eye_white_mask,
+    hks,
+    non_skin_mask,
+    normalise_columns,
+    texture_edges_distance,
+    texture_ica,
+    vertex_texture,
+    wks)
+from mmbuild.geometry.curvature import curvatures, log_abs
+from mmbuild.geometry.laplacian import eigenbasis
+from mmbuild.errors import InputError
+from mmbuild.mesh import TexturedMesh
 
 
 def icosphere(subdivisions=5, radius=1.0):
@@ -361,7 +374,7 @@ def test_candidate_functions_assembly():
 
 def test_real_face_ict_facekit():
     from conftest import require_data
-    from mmbuild.laplacian import submesh
+    from mmbuild.geometry.laplacian import submesh
 
     z = np.load(require_data("ict-facekit", "ict_facekit_light.npz"), allow_pickle=False)
     nf = int(z["face_vertex_range"][1])

@@ -1,5 +1,5 @@
 """Property-based fuzzing of the OBJ, PLY and landmark readers: any input gives a parsed
-mesh (or landmark array) or an :class:`~mmbuild.mesh.InputError`, never another exception.
+mesh (or landmark array) or an :class:`~mmbuild.errors.InputError`, never another exception.
 
 Bounded: a fixed number of examples per reader, no deadline (CI machines are shared)."""
 
@@ -15,7 +15,8 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from mmbuild.io import load_landmarks, load_mesh
-from mmbuild.mesh import InputError, TexturedMesh
+from mmbuild.errors import InputError
+from mmbuild.mesh import TexturedMesh
 
 FUZZ = settings(max_examples=120, deadline=None, derandomize=True,
                 suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large])

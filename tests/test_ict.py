@@ -9,9 +9,9 @@ correspondence a build finds, in millimetres. Run with ``-s`` to see the numbers
 import numpy as np
 import pytest
 
-import ict
-from mmbuild.metrics import principal_angles
-from mmbuild.pipeline import BuildConfig, build
+from mmbuild.datasets import ict
+from mmbuild.datasets.metrics import principal_angles
+from mmbuild.build import BuildConfig, build
 
 N_SCANS = 10
 IDENTITY_SCALE = 1.5   # identity weights ~ N(0, 1.5^2): ~5 mm RMS between people (1.0: 3.3 mm)
@@ -85,7 +85,7 @@ def test_ground_truth_maps_each_vertex_to_its_point_on_the_neutral_mesh(data):
 
 
 def test_texture_colour_is_a_function_of_the_anatomical_point(data):
-    from mmbuild.functions import vertex_texture
+    from mmbuild.correspond.descriptors import vertex_texture
     from scipy.spatial import cKDTree
 
     a, ta = ict.make_ict_scan(data, identity=ict.random_identity(7, scale=IDENTITY_SCALE), seed=7,
@@ -165,7 +165,7 @@ def builds(database, tmp_path_factory, gl_rasteriser):
     scans, truths = database
     out = {}
     for flow in (False, True):
-        cfg = BuildConfig(size=512, template_spacing=2.0, flow=flow)
+        cfg = BuildConfig.from_dict({"uv.size": 512, "template.spacing": 2.0, "flow.enabled": flow})
         folder = tmp_path_factory.mktemp(f"ict_flow{flow}")
         out[flow] = build(scans, folder, cfg, attributes=[t.attributes() for t in truths],
                           rasteriser=gl_rasteriser)
@@ -226,6 +226,6 @@ def test_learned_shape_space_spans_the_ict_identity_space(builds, data, database
 def test_scans_with_open_eyes_and_mouth_build(data, tmp_path, gl_rasteriser):
     scans, truths = ict.make_ict_database(data, 3, seed=2, n_vertices=6000, texture_size=256,
                                           fill_holes=False)
-    res = build(scans, tmp_path, BuildConfig(size=512, template_spacing=4.0, flow=False),
+    res = build(scans, tmp_path, BuildConfig.from_dict({"uv.size": 512, "template.spacing": 4.0, "flow.enabled": False}),
                 attributes=[t.attributes() for t in truths], rasteriser=gl_rasteriser)
     assert res.names == [s.name for s in scans] and not res.failed

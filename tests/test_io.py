@@ -23,7 +23,8 @@ from mmbuild.io import (
     write_image,
 )
 from mmbuild.io.files import _atomic_write
-from mmbuild.mesh import InputError, TexturedMesh
+from mmbuild.errors import InputError
+from mmbuild.mesh import TexturedMesh
 
 DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
 JAMES = DATA / "menpo3d-james"

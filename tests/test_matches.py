@@ -1,4 +1,4 @@
-"""Texture feature matches filtered by functional maps (mmbuild.matches, "Functional Faces" sec. 5).
+"""Texture feature matches filtered by functional maps (mmbuild.correspond.matches, "Functional Faces" sec. 5).
 
 Three synthetic scans of one person (same identity, same skin texture) in three
 expressions -- neutral, smile, brow raise -- each freshly remeshed (~9k vertices) and
@@ -11,12 +11,12 @@ between its two ends evaluated on one common face (the neutral mean face).
 import numpy as np
 import pytest
 
-from mmbuild import matches as mt
-from mmbuild import synth
-from mmbuild.correspond import spectrum, transfer_landmarks
-from mmbuild.mesh import InputError
-from mmbuild.pipeline import reference_layout
-from mmbuild.uvmap import unwrap_scan
+from mmbuild.correspond import matches as mt
+from mmbuild.datasets import synth
+from mmbuild.correspond.transfer import spectrum, transfer_landmarks
+from mmbuild.errors import InputError
+from mmbuild.build import reference_layout
+from mmbuild.uv.scan import unwrap_scan
 
 EXPRESSIONS = [None, [0.0, 0.8], [0.0, 0.0, 0.8]]      # neutral, smile, brow raise
 RELAXED = dict(ratio=0.95, contrast_threshold=0.01)    # section 5: "relax ... yielding noisy matches"

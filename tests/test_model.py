@@ -1,4 +1,4 @@
-"""Tests of mmbuild.model: Procrustes, GPA, PCA with missing data, the Model type.
+"""Tests of mmbuild.model.model: Procrustes, GPA, PCA with missing data, the Model type.
 
 All answers are known by construction: shapes are exact similarity copies, data matrices
 are generated from a known low-rank model.
@@ -10,15 +10,11 @@ import pytest
 from scipy.linalg import subspace_angles
 from scipy.spatial.transform import Rotation
 
-from mmbuild.mesh import InputError, TexturedMesh, check_mesh
-from mmbuild.model import (
-    Model,
-    Similarity,
-    build_model,
-    generalised_procrustes,
-    pca,
-    procrustes,
-)
+from mmbuild.errors import InputError
+from mmbuild.mesh import TexturedMesh, check_mesh
+from mmbuild.model.model import Model, build_model
+from mmbuild.model.procrustes import Similarity, generalised_procrustes, procrustes
+from mmbuild.model.pca import pca
 
 
 def _rotation(seed):

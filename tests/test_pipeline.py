@@ -6,9 +6,10 @@ import h5py
 import numpy as np
 import pytest
 
-from mmbuild import synth
-from mmbuild.metrics import similarity_directions, synth_correspondence_error
-from mmbuild.pipeline import BuildConfig, build, discover_scans
+from mmbuild.datasets import synth
+from mmbuild.datasets.metrics import similarity_directions, synth_correspondence_error
+from mmbuild.build import BuildConfig, build
+from mmbuild.io.scans import discover_scans
 
 
 def gt_error(res):
@@ -28,7 +29,7 @@ def builds(database, tmp_path_factory, gl_rasteriser):
     _, scans, truth = database
     out = {}
     for flow in (False, True):
-        cfg = BuildConfig(size=512, template_spacing=2.0, flow=flow)
+        cfg = BuildConfig.from_dict({"uv.size": 512, "template.spacing": 2.0, "flow.enabled": flow})
         folder = tmp_path_factory.mktemp(f"flow{flow}")
         out[flow] = (build(scans, folder, cfg, attributes=truth, rasteriser=gl_rasteriser), folder)
     return out
@@ -95,7 +96,7 @@ def test_model_file_read_with_plain_h5py(builds):
         assert "color" in f and f["color/model/mean"].shape == mean.shape
     assert (folder / "model.npz").exists() and (folder / "model_meshes" / "mean.ply").exists()
     cfg = (folder / "build.toml").read_text()
-    assert "template_spacing = 2.0" in cfg and "flow = true" in cfg
+    assert "[template]\nspacing = 2.0" in cfg and "[flow]\nenabled = true" in cfg
 
 
 def true_identity_basis(res, model):
@@ -115,7 +116,7 @@ def true_identity_basis(res, model):
 
 def test_learned_shape_space_spans_the_identity_variation(builds):
     """Principal angles between the learned shape subspace and the true identity subspace."""
-    from mmbuild.metrics import principal_angles
+    from mmbuild.datasets.metrics import principal_angles
 
     res, _ = builds[True]
     m = res.model
@@ -129,7 +130,7 @@ def test_learned_shape_space_spans_the_identity_variation(builds):
 
 
 def _write_scans(folder, n, seed):
-    from mmbuild.datasets import write_synthetic
+    from mmbuild.datasets.folders import write_synthetic
 
     return write_synthetic(folder, n=n, n_vertices=6000, seed=seed, quiet=True)
 
@@ -139,7 +140,7 @@ def test_rerun_resumes_and_bad_scans_are_skipped(tmp_path, gl_rasteriser):
     _write_scans(scans_dir, 4, seed=5)
     (scans_dir / "broken.obj").write_text("v 0 0 0\nv 1 0 0\nf 1 2 9\n")
     out = tmp_path / "out"
-    cfg = BuildConfig(size=256, template_spacing=2.0, flow_rounds=1)
+    cfg = BuildConfig.from_dict({"uv.size": 256, "template.spacing": 2.0, "flow.rounds": 1})
     first = build(discover_scans(scans_dir), out, cfg, rasteriser=gl_rasteriser)
     assert sorted(first.recomputed) == [f"face_{i:03d}" for i in range(4)]
     failed = json.loads((out / "failed.json").read_text())
@@ -164,7 +165,7 @@ def test_rerun_resumes_and_bad_scans_are_skipped(tmp_path, gl_rasteriser):
 
 
 def test_fit_model_to_a_new_scan(builds, gl_rasteriser):
-    from mmbuild.fit import fit_scan, load_reference
+    from mmbuild.model.fit import fit_scan, load_reference
     from mmbuild.mesh import closest_points
 
     res, folder = builds[True]
@@ -185,7 +186,7 @@ def test_fit_model_to_a_new_scan(builds, gl_rasteriser):
                         rasteriser=gl_rasteriser)
     assert np.linalg.norm(mean_fit.alpha) < np.linalg.norm(fit.alpha) + 1.0
     # a scan that covers a small part of the template (the chin only) is refused, not "fitted"
-    from mmbuild.mesh import InputError
+    from mmbuild.errors import InputError
 
     keep = new.vertices[:, 1] < np.quantile(new.vertices[:, 1], 0.12)
     faces = new.faces[keep[new.faces].all(1)]
@@ -203,7 +204,7 @@ def test_user_template_mesh_gives_the_model_its_topology(tmp_path, gl_rasteriser
     save_mesh_obj(tmp_path / "template.obj", tmpl)  # writes the .ljson landmark sidecar too
     faces = synth.make_database(4, seed=8, n_vertices=8000, pose="random")
     truth = [{"gt_s": f.st[:, 0], "gt_t": f.st[:, 1]} for f in faces]
-    cfg = BuildConfig(size=256, template=str(tmp_path / "template.obj"), flow_rounds=1)
+    cfg = BuildConfig.from_dict({"uv.size": 256, "template.mesh": str(tmp_path / "template.obj"), "flow.rounds": 1})
     res = build([f.mesh.replace(name=f"f{i}") for i, f in enumerate(faces)], tmp_path / "out", cfg,
                 attributes=truth, rasteriser=gl_rasteriser)
     ids = np.load(tmp_path / "out" / "template.npz")["source_index"]
@@ -229,7 +230,7 @@ def test_kill_9_at_each_stage_then_resume_gives_the_uninterrupted_model(tmp_path
     import sys
 
     from mmbuild.io import save_mesh_obj
-    from mmbuild.synth import make_face
+    from mmbuild.datasets.synth.faces import make_face
 
     scans = tmp_path / "scans"
     scans.mkdir()
@@ -239,7 +240,7 @@ def test_kill_9_at_each_stage_then_resume_gives_the_uninterrupted_model(tmp_path
                          seed=80 + i).mesh.replace(name=f"s{i}")
         save_mesh_obj(scans / f"s{i}.obj", face, landmarks=i < 3)  # s3 gets landmarks from functional maps
     config = tmp_path / "build.toml"
-    config.write_text("size = 128\ntemplate_spacing = 2.0\nflow_rounds = 1\n")
+    config.write_text("[uv]\nsize = 128\n[template]\nspacing = 2.0\n[flow]\nrounds = 1\n")
     cmd = [sys.executable, "-m", "mmbuild", "-v", "build", str(scans), "--config", str(config), "-q", "-o"]
 
     def model(out):
@@ -274,7 +275,7 @@ def test_eos_export_loads_in_eos_and_fits_projected_landmarks(builds, tmp_path):
     instance's coefficients."""
     eos = pytest.importorskip("eos")
     from mmbuild.cli import main
-    from mmbuild.export import load_statismo
+    from mmbuild.model.export import load_statismo
 
     _, folder = builds[True]
     assert main(["export", str(folder), "--format", "eos", "-o", str(tmp_path), "-q"]) == 0

@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 
-from mmbuild.placement import fit_circle, fit_sphere, place, similarity_procrustes, heuristic_rotation
+from mmbuild.uv.placement import fit_circle, fit_sphere, place, similarity_procrustes, heuristic_rotation
 from mmbuild.mesh import TexturedMesh
 
 

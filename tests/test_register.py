@@ -3,10 +3,12 @@
 import numpy as np
 import pytest
 
-from mmbuild import synth
-from mmbuild.laplacian import eigenbasis
-from mmbuild.mesh import InputError, closest_points
-from mmbuild.register import decimate, register_to_scan, similarity_fit
+from mmbuild.datasets import synth
+from mmbuild.datasets.synth.faces import _rotation
+from mmbuild.geometry.laplacian import eigenbasis
+from mmbuild.errors import InputError
+from mmbuild.mesh import closest_points
+from mmbuild.correspond.register import decimate, register_to_scan, similarity_fit
 
 
 @pytest.fixture(scope="module")
@@ -38,7 +40,7 @@ def test_decimate_keeps_the_surface_and_labels_every_vertex(two_faces):
 def test_similarity_fit_recovers_a_transform():
     rng = np.random.default_rng(0)
     X = rng.standard_normal((50, 3))
-    R = synth._rotation(*np.deg2rad([20.0, -10.0, 5.0]))
+    R = _rotation(*np.deg2rad([20.0, -10.0, 5.0]))
     Y = 1.3 * X @ R.T + [1.0, 2.0, 3.0]
     R2, s, t = similarity_fit(X, Y)
     assert np.allclose(R2, R) and np.isclose(s, 1.3) and np.allclose(t, [1, 2, 3])
@@ -50,12 +52,12 @@ def test_registration_recovers_the_landmarks_of_a_moved_remesh(two_faces):
     """The same face remeshed and moved by 15° and 30 mm; the registration starts from a point
     map that is 8 mm and 6° off and carries the landmarks to about a millimetre."""
     ref, scan = two_faces
-    R = synth._rotation(*np.deg2rad([15.0, 5.0, -5.0]))
+    R = _rotation(*np.deg2rad([15.0, 5.0, -5.0]))
     t = np.array([10.0, -30.0, 12.0])
     moved = scan.transformed(R, t)
     basis = eigenbasis(ref.vertices, ref.faces, k=30)
     _, lm_face, lm_bary = closest_points(ref.vertices, ref.faces, ref.landmarks)
-    off = synth._rotation(*np.deg2rad([6.0, 0.0, 0.0]))
+    off = _rotation(*np.deg2rad([6.0, 0.0, 0.0]))
     init = (ref.vertices @ off.T + [8.0, 0.0, 0.0]) @ R.T + t  # a poor initial map
     reg = register_to_scan(ref.vertices, ref.faces, basis.evecs, lm_face, lm_bary, moved.vertices,
                            moved.faces, init, schedule=(3, 6, 10, 20, 30))

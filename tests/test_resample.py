@@ -1,8 +1,8 @@
 import numpy as np
 import pytest
 
-from mmbuild.resample import bilinear, grid_template, resample
-from mmbuild.tps import identity_map
+from mmbuild.uv.resample import bilinear, grid_template, resample
+from mmbuild.align.warps import identity_map
 
 
 def linear_image(h, w, c=3):
@@ -83,7 +83,7 @@ def test_template_subset_reindexes():
 def test_coincident_and_off_region_landmarks():
     """Closed-mouth inner-lip landmarks coincide, and rim landmarks can sit just off the region:
     both still become template vertices."""
-    from mmbuild.align import tps_map
+    from mmbuild.align.groupwise import tps_map
 
     h = w = 96
     yy, xx = np.mgrid[0:h, 0:w]

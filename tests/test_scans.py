@@ -7,9 +7,9 @@ import pytest
 
 from conftest import require_data
 from mmbuild.io import load_image, save_landmarks, save_mesh_obj, write_image
-from mmbuild.mesh import InputError
-from mmbuild.scans import ScanSource, discover_scans, find_texture, load_source, read_manifest
-from mmbuild.synth import make_face
+from mmbuild.errors import InputError
+from mmbuild.io.scans import ScanSource, discover_scans, find_texture, load_source, read_manifest
+from mmbuild.datasets.synth.faces import make_face
 
 
 @pytest.fixture(scope="module")

@@ -2,14 +2,14 @@
 
 Everything here has a known answer: the scan vertices are images of their canonical
 coordinates ``st`` under the closed-form face map, so positions, landmarks and texture
-colours can be checked exactly against :func:`mmbuild.synth.evaluate` and
-:func:`mmbuild.synth.texture_color`.
+colours can be checked exactly against :func:`mmbuild.datasets.synth.surface.evaluate` and
+:func:`mmbuild.datasets.synth.texture.texture_color`.
 """
 
 import numpy as np
 import pytest
 
-from mmbuild import synth
+from mmbuild.datasets import synth
 from mmbuild.landmarks import (INNER_LIP, JAW, LEFT_EYE, MIRROR_68, NOSE_TIP, OUTER_LIP, RIGHT_EYE,
                                canonical_68)
 from mmbuild.mesh import check_mesh, face_normals, vertex_normals

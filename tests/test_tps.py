@@ -3,20 +3,14 @@
 import numpy as np
 import pytest
 
-from mmbuild.mesh import InputError
-from mmbuild.tps import (
-    TPS,
-    coarse_axis,
-    dense_map,
-    fit_tps,
+from mmbuild.errors import InputError
+from mmbuild.align.tps import TPS, dense_map, fit_tps, warp_to_reference
+from mmbuild.uv.layout import pixel_to_uv, uv_to_pixel
+from mmbuild.align.warps import (coarse_axis,
     identity_map,
-    pixel_to_uv,
     upsample_coarse,
-    uv_to_pixel,
     warp_image,
-    warp_mask,
-    warp_to_reference,
-)
+    warp_mask)
 
 A = np.array([[0.93, 0.08], [-0.05, 1.06]])
 B = np.array([11.5, -7.25])
@@ -58,7 +52,7 @@ def test_interpolates_control_points_exactly():
 
 
 def test_evaluation_is_chunked_consistently(monkeypatch):
-    import mmbuild.tps as tps_mod
+    import mmbuild.align.tps as tps_mod
 
     src, dst = face_landmarks(30)
     tps = fit_tps(src, dst)
@@ -355,7 +349,7 @@ def _smooth_warp(p):
 
 
 def test_gcv_smoothing_tps_recovers_an_analytic_warp_from_noisy_points_better_than_exact():
-    from mmbuild.tps import gcv_regularisation
+    from mmbuild.align.tps import gcv_regularisation
 
     rng = np.random.default_rng(3)
     src = rng.uniform(60, 450, (68, 2))
@@ -380,7 +374,7 @@ def test_gcv_smoothing_tps_recovers_an_analytic_warp_from_noisy_points_better_th
 
 
 def test_per_point_regularisation_trusts_the_confident_points():
-    from mmbuild.tps import tps_smoother
+    from mmbuild.align.tps import tps_smoother
 
     rng = np.random.default_rng(4)
     src = rng.uniform(0, 200, (30, 2))

@@ -2,7 +2,7 @@ import numpy as np
 import pytest
 
 from meshes import cylinder, uv_sphere
-from mmbuild.unwrap import UVLayout, auto_layout, project, unwrap
+from mmbuild.uv.layout import UVLayout, auto_layout, project, unwrap
 
 
 def test_cylindrical_projection_is_analytic():

@@ -5,8 +5,8 @@ import pytest
 from scipy import ndimage
 
 from conftest import require_data
-from mmbuild.resample import bilinear
-from mmbuild.unwrap import project
+from mmbuild.uv.resample import bilinear
+from mmbuild.uv.layout import project
 
 
 def _components(mask):
@@ -35,7 +35,7 @@ def james():
 
 
 def test_james_cylindrical_texture_is_contiguous_and_correct(james, gl_rasteriser):
-    from mmbuild.uvmap import unwrap_scan
+    from mmbuild.uv.scan import unwrap_scan
 
     size = 1024
     img = unwrap_scan(james, projection="cylindrical", size=size, rasteriser=gl_rasteriser)
@@ -66,7 +66,7 @@ def test_james_cylindrical_texture_is_contiguous_and_correct(james, gl_rasterise
 
 
 def test_james_spherical(james, gl_rasteriser):
-    from mmbuild.uvmap import unwrap_scan
+    from mmbuild.uv.scan import unwrap_scan
 
     img = unwrap_scan(james, projection="spherical", size=512, rasteriser=gl_rasteriser)
     _, sizes = _components(img.mask)
@@ -76,7 +76,7 @@ def test_james_spherical(james, gl_rasteriser):
 
 def test_lee_perry_smith_centre_of_mass(gl_rasteriser):
     from mmbuild.io import load_mesh
-    from mmbuild.uvmap import unwrap_scan
+    from mmbuild.uv.scan import unwrap_scan
 
     mesh = load_mesh(require_data("lee-perry-smith", "LeePerrySmith.glb"),
                      texture=require_data("lee-perry-smith", "Map-COL.jpg"), flip_v=True)
@@ -133,7 +133,7 @@ def _assert_upright_face(img, placed):
 
 
 def test_save_and_load_round_trip(james, gl_rasteriser, tmp_path):
-    from mmbuild.uvmap import load_uv_images, save_uv_images, unwrap_scan
+    from mmbuild.uv.scan import load_uv_images, save_uv_images, unwrap_scan
 
     img = unwrap_scan(james, size=256, rasteriser=gl_rasteriser,
                       attributes={"height": james.vertices[:, 1]})

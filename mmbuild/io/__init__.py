@@ -2,7 +2,7 @@
 
 Every reader returns the house types (:class:`~mmbuild.mesh.TexturedMesh`,
 ``float32`` images, ``float64`` landmark arrays) and raises
-:class:`~mmbuild.mesh.InputError` -- whose message starts with the offending file
+:class:`~mmbuild.errors.InputError` -- whose message starts with the offending file
 -- for anything a user could have got wrong: a missing or unreadable file, an
 unknown format, a texture the material refers to but that is not there, broken
 geometry, a landmark file of the wrong size or dimension.

@@ -13,7 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
-from mmbuild.mesh import InputError
+from mmbuild.errors import InputError
 
 log = logging.getLogger(__name__)
 

@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 import OpenImageIO as oiio
 
-from mmbuild.mesh import InputError
+from mmbuild.errors import InputError
 
 from mmbuild.io.files import _atomic_write, _existing_file
 

@@ -10,7 +10,7 @@ from pathlib import Path
 
 import numpy as np
 
-from mmbuild.mesh import InputError
+from mmbuild.errors import InputError
 
 from mmbuild.io.files import _atomic_write, _decode_text, _existing_file, _write_bytes_atomic
 

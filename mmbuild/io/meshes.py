@@ -10,7 +10,8 @@ from pathlib import Path
 
 import numpy as np
 
-from mmbuild.mesh import InputError, TexturedMesh, check_mesh
+from mmbuild.errors import InputError
+from mmbuild.mesh import TexturedMesh, check_mesh
 
 from mmbuild.io._raw import _dedupe_rows
 from mmbuild.io.files import _existing_file

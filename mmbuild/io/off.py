@@ -9,7 +9,7 @@ from pathlib import Path
 
 import numpy as np
 
-from mmbuild.mesh import InputError
+from mmbuild.errors import InputError
 
 from mmbuild.io._raw import _Raw, _fan_corners
 from mmbuild.io.files import _decode_text

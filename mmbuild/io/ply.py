@@ -11,7 +11,7 @@ from pathlib import Path
 
 import numpy as np
 
-from mmbuild.mesh import InputError
+from mmbuild.errors import InputError
 
 from mmbuild.io._raw import _Raw, _dedupe_rows, _fan_corners, _merged
 from mmbuild.io.files import _inside, _write_bytes_atomic

@@ -1,0 +1,829 @@
+"""Aligning scans' UV images onto one reference layout (TPS on landmarks, then groupwise flow).
+
+For each scan the alignment is a *backward map* ``map_xy`` on the reference
+image: ``map_xy[y, x]`` is the position in that scan's UV image that
+corresponds to reference pixel ``(x, y)`` (:mod:`mmbuild.align.tps` conventions).
+
+1. :func:`reference_landmarks` — the reference layout is the mean of the
+   scans' landmark pixels (all scans share one :class:`~mmbuild.uv.layout.UVLayout`).
+2. :func:`tps_map` — Bookstein TPS through the landmark pairs.
+3. :func:`groupwise_flow` — the reference appearance is the (masked) mean of
+   the warped scans, re-estimated after every round; each round estimates, for
+   every scan, the optical flow between its currently warped image (source) and
+   that mean (target) and composes it into the scan's map. Scans stream
+   through (``load`` callbacks and a map store), so only one scan's images are
+   in memory at a time.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+from typing import Callable
+
+import cv2
+import numpy as np
+
+from mmbuild.align.flow import compose_maps, estimate_flow
+from mmbuild.align.tps import dense_map, fit_tps
+from mmbuild.align.warps import identity_map, warp_image, warp_mask
+from mmbuild.uv.layout import UVLayout, project
+
+__all__ = ["landmark_pixels", "map_points", "reference_landmarks", "tps_map", "feature_control_points",
+           "flow_feature", "FlowRound",
+           "anchor_map", "groupwise_flow", "warp_with_map", "LandmarkNoise", "pixels_per_mm",
+           "estimate_landmark_noise", "consensus_landmarks", "AlignResult", "TPSFailure", "align_scans", "texture_agreement", "local_residual"]
+
+log = logging.getLogger(__name__)
+
+
+def landmark_pixels(placed_landmarks: np.ndarray, layout: UVLayout, size) -> np.ndarray:
+    """Pixel positions of placed landmarks in a UV image.
+
+    Parameters
+    ----------
+    placed_landmarks : (L, 3) float64
+    layout : UVLayout
+    size : (int, int)
+        ``(H, W)``.
+
+    Returns
+    -------
+    (L, 2) float64
+        ``(x = column, y = row)``.
+    """
+    c = project(np.asarray(placed_landmarks, dtype=np.float64), layout.projection)
+    return layout.uv_to_pixel(layout.to_uv(c), size)
+
+
+def map_points(map_xy: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """Where reference pixels land in a scan: ``map_xy`` sampled (bilinearly) at ``points``.
+
+    Parameters
+    ----------
+    map_xy : (H, W, 2) float32
+        Backward map, reference pixel -> scan pixel.
+    points : (p, 2) float64
+        ``(x, y)`` reference pixels.
+
+    Returns
+    -------
+    (p, 2) float64
+        ``(x, y)`` scan pixels.
+    """
+    from scipy.ndimage import map_coordinates
+
+    m = np.asarray(map_xy)
+    p = np.asarray(points, dtype=np.float64)
+    if m.ndim != 3 or m.shape[2] != 2:
+        raise ValueError(f"map_xy must have shape (H, W, 2), got {m.shape}")
+    if p.ndim != 2 or p.shape[1] != 2:
+        raise ValueError(f"points must have shape (p, 2), got {p.shape}")
+    rc = np.stack([p[:, 1], p[:, 0]])
+    return np.stack([map_coordinates(m[:, :, c].astype(np.float64), rc, order=1, mode="nearest")
+                     for c in (0, 1)], axis=1)
+
+
+def reference_landmarks(landmark_pixels_all: np.ndarray) -> np.ndarray:
+    """The reference layout's landmarks: the mean over scans.
+
+    Parameters
+    ----------
+    landmark_pixels_all : (N, L, 2) float64
+
+    Returns
+    -------
+    (L, 2) float64
+    """
+    a = np.asarray(landmark_pixels_all, dtype=np.float64)
+    if a.ndim != 3 or a.shape[2] != 2 or a.shape[0] < 1:
+        raise ValueError(f"landmark_pixels_all must have shape (N, L, 2), got {a.shape}")
+    return a.mean(axis=0)
+
+
+def tps_map(scan_pixels: np.ndarray, ref_pixels: np.ndarray, size, *, regularisation=0.0,
+            stride: int = 8, extra: tuple | None = None, extra_regularisation: float = 4.0) -> np.ndarray:
+    """Dense backward map (reference pixel -> scan pixel) of the landmark TPS.
+
+    Parameters
+    ----------
+    scan_pixels, ref_pixels : (L, 2) float64
+    size : (int, int)
+    regularisation : float or (L,) float
+        TPS smoothing λ (px²), one for all landmarks or one each.
+    stride : int
+    extra : (scan (q, 2), ref (q, 2)) float64, optional
+        Further control points, e.g. texture feature matches
+        (:func:`feature_control_points`). Landmarks closer than 6 px to one of them
+        (in the reference image) are left out: the matches are the finer evidence.
+    extra_regularisation : float
+        TPS smoothing λ (px²) used when ``extra`` is given, so a few wrong matches
+        bend the spline instead of folding it.
+
+    Returns
+    -------
+    (H, W, 2) float32
+    """
+    src, dst = np.asarray(ref_pixels, np.float64), np.asarray(scan_pixels, np.float64)
+    if src.shape != dst.shape or src.ndim != 2 or src.shape[1] != 2:
+        raise ValueError(f"scan_pixels and ref_pixels must both have shape (L, 2), got {dst.shape} and {src.shape}")
+    if extra is not None and len(extra[0]):
+        e_scan, e_ref = (np.asarray(a, np.float64) for a in extra)
+        if e_scan.shape != e_ref.shape or e_scan.ndim != 2 or e_scan.shape[1] != 2:
+            raise ValueError(f"extra must be two (q, 2) arrays, got {e_scan.shape} and {e_ref.shape}")
+        from scipy.spatial import cKDTree
+
+        far = cKDTree(e_ref).query(src)[0] > 6.0
+        lam = np.broadcast_to(np.asarray(regularisation, np.float64), (len(src),))
+        src = np.concatenate([src[far], e_ref])
+        dst = np.concatenate([dst[far], e_scan])
+        regularisation = np.concatenate([np.maximum(lam[far], extra_regularisation),
+                                         np.full(len(e_ref), float(extra_regularisation))])
+    try:
+        tps = fit_tps(src, dst, regularisation=regularisation)
+    except ValueError as exc:
+        if "coincide" not in str(exc) or np.max(regularisation) > 0:
+            raise
+        # coincident reference landmarks (e.g. closed-mouth inner lips): a slightly smoothing
+        # spline averages the scan's points there instead of failing the build
+        log.warning("coincident reference landmarks: TPS with regularisation 1e-3 (%s)", exc)
+        tps = fit_tps(src, dst, regularisation=1e-3)
+    return dense_map(tps, size, stride=stride)
+
+
+def feature_control_points(scan_pixels: np.ndarray, partner_pixels: np.ndarray, partner_landmarks: np.ndarray,
+                           ref_pixels: np.ndarray, *, cell: float = 8.0, mask: np.ndarray | None = None):
+    """Feature matches with a landmarked partner scan as TPS control points in the reference image.
+
+    The partner's end of each match is carried into the reference image by the
+    partner's own landmark TPS (partner pixel -> reference pixel), then the matches
+    are thinned to the one nearest the centre of each ``cell`` x ``cell`` block of
+    the reference image (thousands of SIFT matches would make the TPS solve slow
+    and add nothing a block apart).
+
+    Parameters
+    ----------
+    scan_pixels, partner_pixels : (p, 2) float64
+        Matched ``(x, y)`` positions in the scan's and the partner's UV images
+        (:class:`mmbuild.correspond.matches.FeatureMatches` ``pix_1``, ``pix_2``).
+    partner_landmarks : (L, 2) float64
+        The partner's landmark pixels.
+    ref_pixels : (L, 2) float64
+        The reference layout's landmark pixels.
+    cell : float
+        Thinning block size (px).
+    mask : (H, W) bool, optional
+        Reference pixels where control points may lie.
+
+    Returns
+    -------
+    scan : (q, 2) float64
+    ref : (q, 2) float64
+    """
+    a = np.asarray(scan_pixels, np.float64).reshape(-1, 2)
+    b = np.asarray(partner_pixels, np.float64).reshape(-1, 2)
+    if a.shape != b.shape:
+        raise ValueError(f"scan_pixels and partner_pixels must have the same shape, got {a.shape} and {b.shape}")
+    if len(a) == 0:
+        return a.copy(), b.copy()
+    to_ref = fit_tps(np.asarray(partner_landmarks, np.float64), np.asarray(ref_pixels, np.float64))
+    r = to_ref(b)
+    if mask is not None:
+        h, w = mask.shape
+        ij = np.round(r).astype(np.int64)
+        inside = (ij[:, 0] >= 0) & (ij[:, 1] >= 0) & (ij[:, 0] < w) & (ij[:, 1] < h)
+        inside[inside] = mask[ij[inside, 1], ij[inside, 0]]
+        a, r = a[inside], r[inside]
+    cells = np.floor(r / cell).astype(np.int64)
+    off = np.linalg.norm(r - (cells + 0.5) * cell, axis=1)
+    order = np.lexsort((off, cells[:, 1], cells[:, 0]))
+    c = cells[order]
+    first = np.ones(len(order), bool)
+    first[1:] = np.any(c[1:] != c[:-1], axis=1)
+    keep = order[first]
+    return a[keep], r[keep]
+
+
+def _masked_blur(img: np.ndarray, valid: np.ndarray, sigma: float) -> np.ndarray:
+    v = valid.astype(np.float32)
+    num = cv2.GaussianBlur(np.where(valid, img, 0).astype(np.float32), (0, 0), sigma)
+    den = cv2.GaussianBlur(v, (0, 0), sigma)
+    return num / np.maximum(den, 1e-6)
+
+
+def flow_feature(texture: np.ndarray | None, normals: np.ndarray | None, *,
+                 channels=("texture",), curvature: np.ndarray | None = None) -> np.ndarray:
+    """The image optical flow is estimated on.
+
+    Parameters
+    ----------
+    texture : (H, W, C) float32 or None
+    normals : (H, W, 3) float32 or None
+    channels : tuple of {"texture", "normals", "curvature"}
+        ``"texture"``: luminance; ``"normals"``: the normal's x and y components;
+        ``"curvature"``: ``tanh(15 mm · H)`` of the mean curvature ``H`` — shape
+        detail where texture has none, and unlike normals invariant to the
+        residual head rotation between scans.
+    curvature : (H, W) float32, optional
+        Mean curvature image (1/mm), needed for ``"curvature"``.
+
+    Returns
+    -------
+    (H, W, K) float32
+        NaN where the scan has no data.
+    """
+    parts = []
+    for ch in channels:
+        if ch == "texture":
+            if texture is None:
+                raise ValueError("flow channel 'texture' needs a texture")
+            t = texture[:, :, :3]
+            lum = t[:, :, 0] * 0.299 + t[:, :, 1] * 0.587 + t[:, :, 2] * 0.114 if t.shape[2] == 3 else t[:, :, 0]
+            parts.append(lum)
+        elif ch == "normals":
+            if normals is None:
+                raise ValueError("flow channel 'normals' needs normals")
+            parts.extend([0.5 + 0.5 * normals[:, :, 0], 0.5 + 0.5 * normals[:, :, 1]])
+        elif ch == "curvature":
+            if curvature is None:
+                raise ValueError("flow channel 'curvature' needs a mean-curvature image")
+            parts.append(0.5 + 0.5 * np.tanh(15.0 * curvature))
+        else:
+            raise ValueError(f"unknown flow channel {ch!r} (use 'texture', 'normals' or 'curvature')")
+    return np.stack(parts, axis=2).astype(np.float32)
+
+
+def warp_with_map(image: np.ndarray, mask: np.ndarray, map_xy: np.ndarray):
+    """Warp a scan image (and its mask) onto the reference through ``map_xy``.
+
+    Returns
+    -------
+    warped : (H, W[, C]) float32 (NaN outside the mask)
+    warped_mask : (H, W) bool
+    """
+    return (warp_image(image, map_xy, mask=mask),
+            warp_mask(mask, map_xy))
+
+
+@dataclass(frozen=True)
+class FlowRound:
+    """Statistics of one groupwise flow round.
+
+    Attributes
+    ----------
+    round : int
+    mean_flow_px : float
+        Mean flow magnitude over scans and valid pixels (how much the maps moved).
+    residual : float
+        Mean absolute difference between the warped scans and the reference
+        before this round's flow.
+    """
+
+    round: int
+    mean_flow_px: float
+    residual: float
+
+
+def _resize_flow(flow: np.ndarray, size) -> np.ndarray:
+    h, w = size
+    sy, sx = h / flow.shape[0], w / flow.shape[1]
+    up = cv2.resize(flow, (w, h), interpolation=cv2.INTER_LINEAR)
+    up[:, :, 0] *= sx
+    up[:, :, 1] *= sy
+    return up
+
+
+def anchor_map(map_xy: np.ndarray, ref_pixels: np.ndarray, scan_pixels: np.ndarray, *,
+               regularisation: float = 1.0, strength: float = 1.0) -> np.ndarray:
+    """Correct a map so the reference landmarks land exactly on the scan's landmarks again.
+
+    The residual ``map(ref_l) - scan_l`` at the landmarks is interpolated by a TPS over
+    the reference image and subtracted: the flow keeps its detail between landmarks but
+    cannot drag the landmarks (or slide the whole scan) away from where they were placed.
+
+    Parameters
+    ----------
+    map_xy : (H, W, 2) float32
+    ref_pixels, scan_pixels : (L, 2) float64
+    regularisation : float
+        TPS smoothing of the correction (px²).
+    strength : float
+        Fraction of the residual removed: 1 = the landmarks are kept exactly; less for
+        landmarks no more reliable than the flow (see :func:`anchor_strength`).
+
+    Returns
+    -------
+    (H, W, 2) float32
+    """
+    if not 0.0 <= strength <= 1.0:
+        raise ValueError(f"strength must be in [0, 1], got {strength}")
+    if strength == 0.0:
+        return np.asarray(map_xy, np.float32).copy()
+    h, w = map_xy.shape[:2]
+    resid = map_points(map_xy, ref_pixels) - scan_pixels
+    tps = fit_tps(ref_pixels, ref_pixels + resid, regularisation=regularisation)
+    disp = dense_map(tps, (h, w)) - identity_map((h, w))
+    return (map_xy - strength * disp).astype(np.float32)
+
+
+def groupwise_flow(n_scans: int, load: Callable[[int], tuple], get_map: Callable[[int], np.ndarray],
+                   put_map: Callable[[int, np.ndarray], None], *, rounds: int = 3,
+                   min_coverage: float = 0.5, scale: float = 1.0, flow_kwargs: dict | None = None,
+                   anchors: tuple | None = None, target_scans=None, target_rounds: int | None = None,
+                   progress: Callable | None = None) -> list:
+    """Groupwise optical-flow refinement of every scan's map.
+
+    Parameters
+    ----------
+    n_scans : int
+    load : callable ``i -> (feature (Hs, Ws, K) float32, mask (Hs, Ws) bool)``
+        The scan's flow feature image (see :func:`flow_feature`) and mask.
+    get_map, put_map : callables
+        Read / replace scan ``i``'s current map ``(H, W, 2) float32``.
+    rounds : int
+        Reference re-estimations (each costs one flow per scan).
+    min_coverage : float
+        Reference pixels valid in fewer than this fraction of scans are masked out.
+    scale : float
+        Estimate flow at this fraction of the reference resolution (then upsample).
+    flow_kwargs : dict, optional
+        Passed to :func:`mmbuild.align.flow.estimate_flow`.
+    anchors : (ref_pixels (L, 2), scan_pixels (N, L, 2), trusted (N,) bool[, strength]), optional
+        Landmarks the maps must keep (see :func:`anchor_map`), applied after every round
+        to the scans whose landmarks are ``trusted`` (hand-placed; landmarks estimated by
+        functional maps are left free for the flow to correct); ``strength`` (default 1):
+        the fraction of the departure removed, for noisy landmarks.
+    target_scans : (N,) bool, optional
+        Scans whose warped images form the reference appearance (default: all). With
+        hand-landmarked scans among functional-map-landmarked ones, the mean of the
+        landmarked scans is a sharp, well-placed target where the mean of all is blurred
+        by the less accurate landmarks.
+    target_rounds : int, optional
+        Use ``target_scans`` for the first this many rounds only, then all scans
+        (default: every round).
+    progress : callable, optional
+        Wraps an iterable (e.g. a tqdm factory) for progress reporting.
+
+    Returns
+    -------
+    list of FlowRound
+    """
+    flow_kwargs = dict(flow_kwargs or {})
+    wrap = progress or (lambda it, **_: it)
+    history = []
+    if target_scans is not None:
+        target_scans = np.asarray(target_scans, dtype=bool)
+        if target_scans.shape != (n_scans,) or not target_scans.any():
+            raise ValueError(f"target_scans must be a (n_scans,) = ({n_scans},) bool array with at least one "
+                             f"True, got shape {target_scans.shape}")
+    for r in range(rounds):
+        # 1. the reference: masked mean of the currently warped scans (streamed)
+        acc = cnt = None
+        use = (np.ones(n_scans, bool) if target_scans is None or (target_rounds is not None and r >= target_rounds)
+               else target_scans)
+        for i in wrap([i for i in range(n_scans) if use[i]], desc=f"flow {r + 1}/{rounds}: mean"):
+            feat, mask = load(i)
+            warped, wmask = warp_with_map(feat, mask, get_map(i))
+            if acc is None:
+                acc = np.zeros(warped.shape, np.float64)
+                cnt = np.zeros(wmask.shape, np.float64)
+            acc[wmask] += warped[wmask]
+            cnt += wmask
+        ref_mask = cnt >= max(1.0, min_coverage * int(use.sum()))
+        ref = np.where(ref_mask[..., None], acc / np.maximum(cnt, 1)[..., None], 0).astype(np.float32)
+        # 2. every scan's flow against the reference
+        total_flow, total_res, n_px = 0.0, 0.0, 0
+        for i in wrap(range(n_scans), desc=f"flow {r + 1}/{rounds}: align"):
+            feat, mask = load(i)
+            m = get_map(i)
+            warped, wmask = warp_with_map(feat, mask, m)
+            both = wmask & ref_mask
+            if not both.any():
+                log.warning("scan %d does not overlap the reference; its map is unchanged", i)
+                continue
+            total_res += float(np.abs(warped[both] - ref[both]).mean()) * both.sum()
+            flow = _flow_at_scale(ref, warped, ref_mask, wmask, scale, flow_kwargs)
+            new = compose_maps(m, flow)
+            if anchors is not None and anchors[2][i]:
+                new = anchor_map(new, anchors[0], anchors[1][i],
+                                 strength=float(anchors[3]) if len(anchors) > 3 else 1.0)
+            put_map(i, new)
+            mag = np.linalg.norm(flow, axis=2)[both]
+            total_flow += float(mag.sum())
+            n_px += int(both.sum())
+        stats = FlowRound(r, total_flow / max(n_px, 1), total_res / max(n_px, 1))
+        log.info("flow round %d: mean flow %.3f px, residual %.4f", r, stats.mean_flow_px, stats.residual)
+        history.append(stats)
+    return history
+
+
+def _flow_at_scale(ref, src, ref_mask, src_mask, scale, flow_kwargs):
+    """:func:`estimate_flow` of ``src`` onto ``ref``, estimated at ``scale`` of the resolution."""
+    if scale == 1.0:
+        return estimate_flow(ref, src, mask=ref_mask, source_mask=src_mask, **flow_kwargs)
+    h, w = ref.shape[:2]
+    sz = (max(8, int(round(w * scale))), max(8, int(round(h * scale))))
+
+    def small(a, nearest=False):
+        return cv2.resize(a, sz, interpolation=cv2.INTER_NEAREST if nearest else cv2.INTER_AREA)
+
+    flow = estimate_flow(small(ref), small(np.nan_to_num(src)), mask=small(ref_mask.astype(np.uint8), True) > 0,
+                         source_mask=small(src_mask.astype(np.uint8), True) > 0, **flow_kwargs)
+    return _resize_flow(flow, ref.shape[:2])
+
+
+# --------------------------------------------------------------------------------------
+# landmarks as noisy observations
+# --------------------------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class LandmarkNoise:
+    """How far the landmarks are to be trusted (see :func:`estimate_landmark_noise`).
+
+    Attributes
+    ----------
+    sigma_px : float
+        Landmark noise, standard deviation per image axis (px), beyond ``floor_px``.
+    tps_regularisation : float
+        Smoothing λ (px²) of the landmark TPS.
+    anchor_strength : float
+        Fraction of the flow's departure from the landmarks removed after every flow
+        round (:func:`anchor_map`): ``flow_var / (flow_var + sigma_px²)``.
+    weights : (L,) float64 or None
+        Per-landmark factor of the smoothing (0: the landmark moves with a structure
+        of its own, e.g. lips in expressions, and is interpolated); None = all 1.
+    """
+
+    sigma_px: float
+    tps_regularisation: float
+    anchor_strength: float
+    weights: np.ndarray | None = None
+
+    def landmark_regularisation(self):
+        """The TPS λ per landmark (px²): a float, or (L,) with :attr:`weights`."""
+        return self.tps_regularisation if self.weights is None else self.tps_regularisation * self.weights
+
+
+def pixels_per_mm(layout: UVLayout, size) -> float:
+    """Scale of a UV image at the face: UV pixels per millimetre of the canonical face
+    (RMS spread of :func:`mmbuild.landmarks.canonical_68` placed and projected, over its
+    spread in the frontal plane)."""
+    from mmbuild.landmarks import canonical_68
+    from mmbuild.mesh import TexturedMesh
+    from mmbuild.uv.placement import place
+
+    lm = canonical_68()
+    dummy = TexturedMesh(lm, np.array([[0, 1, 2]], dtype=np.int64), landmarks=lm)
+    placed = place(dummy, projection=layout.projection).apply(lm)
+    px = landmark_pixels(placed, layout, size)
+    d_px = np.sqrt(((px - px.mean(0)) ** 2).sum(1).mean())
+    d_mm = np.sqrt(((placed[:, :2] - placed[:, :2].mean(0)) ** 2).sum(1).mean())
+    return float(d_px / d_mm)
+
+
+def estimate_landmark_noise(ref_pixels: np.ndarray, scan_pixels: np.ndarray, *, floor_px: float,
+                            flow_px: float, outlier: float | None = None) -> LandmarkNoise:
+    """Landmark noise of a group of scans from the roughness of their landmark layouts.
+
+    Differences between people (and expressions) move neighbouring landmarks together; a
+    detector's or a clicker's errors are independent from landmark to landmark. A smoothing
+    TPS from the reference layout to every scan's landmarks, its λ chosen by generalised
+    cross-validation pooled over the scans (:func:`mmbuild.align.tps.gcv_regularisation`), leaves
+    the independent part as residual. Clean landmarks of real faces leave some residual too
+    (fine anatomy the spline does not follow): ``floor_px`` of it is not counted as noise.
+
+    Parameters
+    ----------
+    ref_pixels : (L, 2) float64
+    scan_pixels : (N, L, 2) float64
+    floor_px : float
+        Residual (per-axis standard deviation, px) expected of clean landmarks.
+    flow_px : float
+        Per-axis error (px) of a landmark position read off the aligned maps
+        (:func:`consensus_landmarks`), against which the landmarks are weighed.
+    outlier : float, optional
+        A landmark whose mean squared residual over the scans exceeds this many times the
+        median landmark's is taken to move with a structure of its own (lips, lids in
+        expressions): it gets weight 0 (is interpolated) and GCV is redone on the others.
+        Off by default: on ICT-FaceKit scans it flagged the inner lips of every set and,
+        with 2 mm landmark noise, cut the smoothing 40-fold (spread 1.29 -> 1.75 mm).
+
+    Returns
+    -------
+    LandmarkNoise
+        ``tps_regularisation = 0`` and ``anchor_strength = 1`` for clean landmarks.
+    """
+    from mmbuild.align.tps import fit_tps, gcv_regularisation
+
+    ref = np.asarray(ref_pixels, np.float64)
+    Y = np.asarray(scan_pixels, np.float64)
+    lam, s2 = gcv_regularisation(ref, Y)
+    weights = None
+    if outlier is not None and lam > 0 and len(Y) >= 2:
+        # a landmark whose residual is far above the others' (typically: lips and eyelids
+        # moving with an expression) carries a structure of its own, not noise
+        r2 = np.stack([((fit_tps(ref, y, regularisation=lam)(ref) - y) ** 2).sum(1) for y in Y]).mean(0)
+        own = r2 > outlier * np.median(r2)
+        if own.any() and not own.all():
+            weights = (~own).astype(np.float64)
+            lam, s2 = gcv_regularisation(ref, Y, weights=weights)
+    excess = max(0.0, s2 - floor_px ** 2)
+    sigma = float(np.sqrt(excess))
+    if excess == 0.0 or lam == 0.0:
+        return LandmarkNoise(0.0, 0.0, 1.0)
+    # the GCV λ is for the whole residual; only the excess is noise to be smoothed away
+    lam = float(lam) * excess / s2
+    return LandmarkNoise(sigma, lam, float(flow_px ** 2 / (flow_px ** 2 + excess)), weights)
+
+
+def consensus_landmarks(map_xy: np.ndarray, ref_pixels: np.ndarray, scan_pixels: np.ndarray,
+                        noise: LandmarkNoise, *, flow_px: float) -> np.ndarray:
+    """A scan's landmarks re-estimated from the group: where its aligned map puts the reference
+    landmarks, fused with the given landmarks by their variances.
+
+    Parameters
+    ----------
+    map_xy : (H, W, 2) float32
+        The scan's map after groupwise alignment with the landmarks only loosely anchored.
+    ref_pixels, scan_pixels : (L, 2) float64
+    noise : LandmarkNoise
+    flow_px : float
+        Per-axis error (px) of the map's landmark positions.
+
+    Returns
+    -------
+    (L, 2) float64
+        ``(f² l + s² c) / (f² + s²)`` with ``l`` the given landmarks, ``c`` the map's,
+        ``s = noise.sigma_px`` and ``f = flow_px``.
+    """
+    c = map_points(map_xy, ref_pixels)
+    s2, f2 = noise.sigma_px ** 2, flow_px ** 2
+    if s2 == 0.0:
+        return np.asarray(scan_pixels, np.float64).copy()
+    return (f2 * np.asarray(scan_pixels, np.float64) + s2 * c) / (f2 + s2)
+
+
+class TPSFailure(ValueError):
+    """A scan's landmark TPS could not be fitted (:func:`align_scans`); ``index`` is the scan,
+    ``error`` the cause."""
+
+    def __init__(self, index: int, error: BaseException):
+        super().__init__(str(error))
+        self.index = int(index)
+        self.error = error
+
+
+@dataclass(frozen=True, eq=False)
+class AlignResult:
+    """What :func:`align_scans` did.
+
+    Attributes
+    ----------
+    history : list of FlowRound
+    landmarks : (N, L, 2) float64
+        The landmarks the final maps were anchored to (given, re-read from the maps for
+        functional-map scans, or fused with the group's consensus for noisy ones).
+    noise : LandmarkNoise
+        The landmark noise assumed in the first pass.
+    flowed : bool
+        Whether the flow ran.
+    """
+
+    history: list
+    landmarks: np.ndarray
+    noise: LandmarkNoise
+    flowed: bool = False
+
+
+def _fused_noise(noise: LandmarkNoise, flow_px: float) -> LandmarkNoise:
+    """The noise left after :func:`consensus_landmarks` (the variances combine as in a mean)."""
+    s2, f2 = noise.sigma_px ** 2, flow_px ** 2
+    if s2 == 0.0:
+        return noise
+    left = s2 * f2 / (s2 + f2)
+    return LandmarkNoise(float(np.sqrt(left)), noise.tps_regularisation * left / s2, float(f2 / (f2 + left)),
+                         noise.weights)
+
+
+def align_scans(scan_pixels: np.ndarray, ref_pixels: np.ndarray, size, load: Callable[[int], tuple],
+                get_map: Callable[[int], np.ndarray], put_map: Callable[[int, np.ndarray], None], *,
+                trusted=None, noise: LandmarkNoise | None = None, flow_px: float = 1.0,
+                consensus_passes: int = 1, passes: int = 1, tps_regularisation: float = 0.0,
+                tps_stride: int = 8, extra: dict | None = None, flow: bool = True, flow_rounds: int = 3,
+                flow_scale: float = 1.0, flow_kwargs: dict | None = None, anchor: bool = True,
+                target_scans=None, target_rounds: int | None = None, flow_gate: Callable[[], bool] | None = None,
+                local_radius: float | None = None, progress: Callable | None = None) -> AlignResult:
+    """Every scan's map onto the reference: landmark TPS, groupwise flow, landmark re-estimation.
+
+    Pass after pass: a TPS through each scan's current landmarks (smoothing by
+    ``noise.tps_regularisation`` where the landmarks are noisy), then
+    :func:`groupwise_flow` anchored to the landmarks only as strongly as they deserve
+    (``noise.anchor_strength``); between passes, landmarks that came from functional maps
+    (not ``trusted``) are re-read from the maps and noisy trusted ones are fused with the
+    group's consensus (:func:`consensus_landmarks`), which lowers their noise for the next
+    pass.
+
+    Parameters
+    ----------
+    scan_pixels : (N, L, 2) float64
+        Every scan's landmark pixels.
+    ref_pixels : (L, 2) float64
+    size : (int, int)
+    load, get_map, put_map : callables
+        As for :func:`groupwise_flow`.
+    trusted : (N,) bool, optional
+        Hand-placed landmarks (default: all).
+    noise : LandmarkNoise, optional
+        Noise of the trusted landmarks (:func:`estimate_landmark_noise`); default: exact.
+    flow_px : float
+        Per-axis error (px) of landmarks read off the aligned maps.
+    consensus_passes : int
+        Extra passes for noisy landmarks (each one fusion with the consensus and one more
+        TPS + flow); run only when ``noise.sigma_px > flow_px``.
+    passes : int
+        Passes when some scans' landmarks came from functional maps.
+    tps_regularisation, tps_stride, extra : see :func:`tps_map`
+        ``extra``: ``{scan index: (scan (q, 2), ref (q, 2))}`` further control points.
+    flow, flow_rounds, flow_scale, flow_kwargs, target_scans, target_rounds : see :func:`groupwise_flow`
+    anchor : bool
+        Anchor the flow to the trusted landmarks at all.
+    flow_gate : callable, optional
+        Called once after the first TPS pass (the maps are in the store); False skips the
+        flow (e.g. :func:`texture_agreement` finds that the scans are of different people).
+    local_radius : float, optional
+        With a smoothing TPS: add back ``noise.anchor_strength`` of each landmark's residual
+        through :func:`local_residual` of this radius (px), so landmarks as clean as the
+        flow stay (nearly) exact while the map far from them keeps the smooth spline.
+    progress : callable, optional
+
+    Returns
+    -------
+    AlignResult
+
+    Raises
+    ------
+    TPSFailure
+        A scan's TPS failed (the caller may drop it and align the rest).
+    """
+    given = np.asarray(scan_pixels, np.float64)
+    n = given.shape[0]
+    trusted = np.ones(n, bool) if trusted is None else np.asarray(trusted, bool)
+    if trusted.shape != (n,):
+        raise ValueError(f"trusted must have shape ({n},), got {trusted.shape}")
+    noise = noise or LandmarkNoise(0.0, 0.0, 1.0)
+    extra = extra or {}
+    wrap = progress or (lambda it, **_: it)
+    use_flow = flow and flow_rounds > 0
+    n_pass = 1
+    if use_flow:
+        # the consensus is worth a pass only when it is better than the landmarks
+        n_pass = max(passes if not trusted.all() else 1,
+                     1 + int(consensus_passes) if noise.sigma_px > flow_px and trusted.any() else 1)
+    cur = given.copy()
+    history = []
+    first = noise
+    for p in range(n_pass):
+        for j in wrap(range(n), desc="tps" if n_pass == 1 else f"tps {p + 1}/{n_pass}"):
+            lam = tps_regularisation + (noise.landmark_regularisation() if trusted[j] else 0.0)
+            try:
+                m = tps_map(cur[j], ref_pixels, size, regularisation=lam, stride=tps_stride, extra=extra.get(j))
+                if local_radius and trusted[j] and noise.tps_regularisation > 0 and extra.get(j) is None:
+                    resid = cur[j] - map_points(m, ref_pixels)
+                    m = m + noise.anchor_strength * local_residual(ref_pixels, resid, size, radius=local_radius)
+            except (ValueError, np.linalg.LinAlgError) as exc:
+                raise TPSFailure(j, exc) from None
+            put_map(j, m)
+        if not use_flow:
+            break
+        if p == 0 and flow_gate is not None and not flow_gate():
+            log.info("flow skipped: the scans' skin detail does not agree (different people)")
+            use_flow = False
+            break
+        anchors = None
+        if anchor and trusted.any():
+            anchors = (ref_pixels, cur, trusted, noise.anchor_strength)
+        history += groupwise_flow(n, load, get_map, put_map, rounds=flow_rounds, scale=flow_scale,
+                                  flow_kwargs=flow_kwargs, anchors=anchors, target_scans=target_scans,
+                                  target_rounds=target_rounds, progress=progress)
+        if p + 1 < n_pass:
+            for j in range(n):
+                if not trusted[j]:
+                    cur[j] = map_points(get_map(j), ref_pixels)
+                elif noise.sigma_px > 0:
+                    cur[j] = consensus_landmarks(get_map(j), ref_pixels, given[j], noise, flow_px=flow_px)
+            if trusted.any() and noise.sigma_px > 0:
+                noise = _fused_noise(noise, flow_px)
+    return AlignResult(history, cur, first, use_flow)
+
+
+def _detail(lum: np.ndarray, valid: np.ndarray, sigma: float) -> np.ndarray:
+    """Band-pass of a luminance image (difference of masked Gaussians at sigma and 4 sigma)."""
+    fine = _masked_blur(lum, valid, sigma)
+    coarse = _masked_blur(lum, valid, 4.0 * sigma)
+    return np.where(valid, fine - coarse, 0.0).astype(np.float32)
+
+
+def texture_agreement(n_scans: int, load: Callable[[int], tuple], get_map: Callable[[int], np.ndarray], *,
+                      sigma: float = 1.0, erode: int = 4, exclude: np.ndarray | None = None) -> np.ndarray:
+    """How well each scan's skin detail matches the others' once aligned (is it one person?).
+
+    Skin detail (pores, spots, moles) corresponds between scans of one person and not at
+    all between people, so optical flow on texture helps the one and misleads the other.
+    For every scan, the normalised correlation of its texture's band-pass detail (difference
+    of Gaussians at ``sigma`` and ``4 sigma`` px), warped by its current map, with the mean
+    detail of all *other* scans, over the pixels every scan covers: about 0 between
+    different people's skins, clearly positive within one person.
+
+    Parameters
+    ----------
+    n_scans : int
+    load : callable ``i -> (texture (Hs, Ws, C) float32, mask (Hs, Ws) bool)``
+    get_map : callable ``i -> (H, W, 2) float32``
+    sigma : float
+    erode : int
+        Pixels trimmed from the common region's border.
+    exclude : (H, W) bool, optional
+        Reference pixels left out, e.g. around the landmarks, where brows, lash lines and
+        lips are structure every person shares.
+
+    Returns
+    -------
+    (N,) float64
+        Correlations in [-1, 1] (NaN for a scan with too little common area).
+    """
+    details, masks = [], []
+    for i in range(n_scans):
+        tex, mask = load(i)
+        t = tex[:, :, :3]
+        lum = (t[:, :, 0] * 0.299 + t[:, :, 1] * 0.587 + t[:, :, 2] * 0.114) if t.shape[2] == 3 else t[:, :, 0]
+        w, wm = warp_with_map(lum.astype(np.float32), mask, get_map(i))
+        details.append(_detail(np.nan_to_num(w), wm, sigma))
+        masks.append(wm)
+    common = np.logical_and.reduce(masks)
+    if erode:
+        common = cv2.erode(common.astype(np.uint8), np.ones((2 * erode + 1, 2 * erode + 1), np.uint8)) > 0
+    if exclude is not None:
+        common &= ~np.asarray(exclude, bool)
+    out = np.full(n_scans, np.nan)
+    if common.sum() < 256 or n_scans < 2:
+        return out
+    D = np.stack([d[common] for d in details]).astype(np.float64)
+    D -= D.mean(1, keepdims=True)
+    total = D.sum(0)
+    for i in range(n_scans):
+        other = (total - D[i]) / (n_scans - 1)
+        den = np.linalg.norm(D[i]) * np.linalg.norm(other)
+        out[i] = float(D[i] @ other / den) if den > 0 else np.nan
+    return out
+
+
+def local_residual(ref_pixels: np.ndarray, residual: np.ndarray, size, *, radius: float,
+                   stride: int | None = None, ridge: float = 1e-6) -> np.ndarray:
+    """A displacement field that takes the value ``residual`` at the landmarks and fades to 0
+    within a few ``radius`` of them (Gaussian radial basis interpolation).
+
+    A smoothing TPS follows the landmarks' common, smooth motion and leaves each one a
+    small residual; adding it back through this field makes the map exact at the landmarks
+    without bending it far from them.
+
+    Parameters
+    ----------
+    ref_pixels : (L, 2) float64
+    residual : (L, 2) float64
+        Wanted displacement at each landmark (px).
+    size : (int, int)
+    radius : float
+        Gaussian sigma (px).
+    stride : int, optional
+        Evaluated on a coarse grid and upsampled bilinearly (as :func:`mmbuild.align.tps.dense_map`);
+        default ``radius / 3`` (then within ~0.05 px of exact at the landmarks).
+    ridge : float
+        Relative Tikhonov term of the interpolation (coincident landmarks get their mean).
+
+    Returns
+    -------
+    (H, W, 2) float32
+    """
+    from mmbuild.align.warps import coarse_axis, upsample_coarse
+
+    c = np.asarray(ref_pixels, np.float64)
+    r = np.asarray(residual, np.float64)
+    if c.shape != r.shape or c.ndim != 2 or c.shape[1] != 2:
+        raise ValueError(f"ref_pixels and residual must both have shape (L, 2), got {c.shape} and {r.shape}")
+    if not radius > 0:
+        raise ValueError(f"radius must be > 0, got {radius}")
+    h, w = size
+    stride = max(1, int(radius // 3)) if stride is None else int(stride)
+    d2 = ((c[:, None, :] - c[None, :, :]) ** 2).sum(-1)
+    phi = np.exp(-d2 / (2 * radius ** 2))
+    coef = np.linalg.solve(phi + ridge * np.eye(len(c)), r)
+    xs, ys = coarse_axis(w, stride), coarse_axis(h, stride)
+    gx, gy = np.meshgrid(xs, ys)
+    g = np.stack([gx.ravel(), gy.ravel()], 1)
+    out = np.empty((len(g), 2))
+    step = max(1, 2_000_000 // max(1, len(c)))  # bounds the (points, landmarks) kernel block
+    for a in range(0, len(g), step):
+        q = g[a:a + step]
+        d2 = (q[:, None, 0] - c[None, :, 0]) ** 2 + (q[:, None, 1] - c[None, :, 1]) ** 2
+        out[a:a + step] = np.exp(-d2 / (2 * radius ** 2)) @ coef
+    return upsample_coarse(out.reshape(ys.size, xs.size, 2), (h, w), stride).astype(np.float32)

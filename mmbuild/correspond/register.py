@@ -1,0 +1,364 @@
+"""Extrinsic helpers for the functional-map correspondence: decimated copies of scans for the
+spectral work, and a non-rigid registration of the reference onto a scan that refines the
+landmarks the maps carried over.
+
+* :func:`decimate` — vertex clustering on a cubic grid sized for a target vertex count; the
+  copy keeps per-vertex colours (the mean colour of each cluster) and a label per original
+  vertex, so anything found on the copy goes back to the scan by position.
+* :func:`register_to_scan` — similarity alignment from the map's correspondences (trimmed
+  Procrustes), point-to-plane rigid ICP, then a smooth displacement of the reference in its own
+  low-frequency Laplace–Beltrami eigenfunctions (coarse to fine), fitted by symmetric
+  closest points with boundary and normal rejection. Its landmarks are the reference's,
+  carried on the deformed reference and projected onto the scan.
+
+Why: the maps alone put ICT-FaceKit landmarks 5 mm off (they are intrinsic, blind to where
+on a flat cheek a point lies, and the point map snaps to noisy spectral neighbours); once the
+face is rigidly in place, the shape itself pins the nose, lips, eyes and chin.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from mmbuild.errors import InputError
+from mmbuild.mesh import TexturedMesh, closest_points, vertex_normals
+
+__all__ = ["Decimation", "decimate", "Registration", "register_to_scan", "similarity_fit"]
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True, eq=False)
+class Decimation:
+    """A decimated copy of a mesh.
+
+    Attributes
+    ----------
+    mesh : TexturedMesh
+        The copy (``vertex_colors`` from the original's texture or colours, no texture, no
+        landmarks), its largest connected piece.
+    labels : (n,) int64
+        Vertex of the copy each original vertex was merged into (-1: dropped with a small
+        piece).
+    """
+
+    mesh: TexturedMesh
+    labels: np.ndarray
+
+
+def decimate(mesh: TexturedMesh, n_target: int) -> Decimation:
+    """Vertex-clustering decimation to about ``n_target`` vertices.
+
+    Parameters
+    ----------
+    mesh : TexturedMesh
+    n_target : int
+        Wanted vertex count (the copy lands within about 20 % of it).
+
+    Returns
+    -------
+    Decimation
+    """
+    from mmbuild.correspond.descriptors import vertex_texture
+    from mmbuild.geometry.laplacian import largest_component
+
+    v = np.asarray(mesh.vertices, dtype=np.float64)
+    f = np.asarray(mesh.faces, dtype=np.int64)
+    n_target = int(n_target)
+    if n_target < 100:
+        raise InputError("n_target", f"must be at least 100, got {n_target}")
+    col = vertex_texture(mesh) if (mesh.has_texture or mesh.vertex_colors is not None) else None
+    area = 0.5 * np.linalg.norm(np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]]), axis=1).sum()
+    h = np.sqrt(area / n_target)
+    lo = v.min(axis=0)
+    for _ in range(6):  # a few bisection steps on the cell size
+        key = np.floor((v - lo) / h).astype(np.int64)
+        _, lab = np.unique(key, axis=0, return_inverse=True)
+        lab = lab.ravel()
+        m = int(lab.max()) + 1
+        if 0.85 * n_target <= m <= 1.15 * n_target:
+            break
+        h *= np.sqrt(m / n_target)
+    cnt = np.bincount(lab, minlength=m).astype(np.float64)
+    P = np.stack([np.bincount(lab, weights=v[:, c], minlength=m) for c in range(3)], 1) / cnt[:, None]
+    F = lab[f]
+    ok = (F[:, 0] != F[:, 1]) & (F[:, 1] != F[:, 2]) & (F[:, 0] != F[:, 2])
+    F = F[ok]
+    _, first = np.unique(np.sort(F, axis=1), axis=0, return_index=True)
+    F = F[np.sort(first)]
+    keep = largest_component(P, F)
+    new = np.full(m, -1, np.int64)
+    new[keep] = np.arange(len(keep))
+    F = new[F]
+    F = F[(F >= 0).all(axis=1)]
+    C = None
+    if col is not None:
+        C = (np.stack([np.bincount(lab, weights=col[:, c], minlength=m) for c in range(3)], 1)
+             / cnt[:, None])[keep].astype(np.float32)
+    copy = TexturedMesh(vertices=P[keep], faces=F, vertex_colors=C, name=mesh.name, source=mesh.source)
+    return Decimation(mesh=copy, labels=new[lab])
+
+
+def similarity_fit(src: np.ndarray, dst: np.ndarray, w: np.ndarray | None = None, *, scale: bool = True):
+    """Weighted least-squares similarity ``dst ≈ s R src + t``.
+
+    Parameters
+    ----------
+    src, dst : (k, 3) float64
+    w : (k,) float64, optional
+    scale : bool
+        Fit the scale (else ``s = 1``: rigid).
+
+    Returns
+    -------
+    R : (3, 3) float64
+    s : float
+    t : (3,) float64
+    """
+    w = np.ones(len(src)) if w is None else np.asarray(w, dtype=np.float64)
+    w = w / w.sum()
+    ma, mb = w @ src, w @ dst
+    a, b = src - ma, dst - mb
+    U, S, Vt = np.linalg.svd((b * w[:, None]).T @ a)
+    d = np.sign(np.linalg.det(U @ Vt)) or 1.0
+    D = np.array([1.0, 1.0, d])
+    R = (U * D) @ Vt
+    s = float((S * D).sum() / (w @ (a ** 2).sum(axis=1))) if scale else 1.0
+    return R, s, mb - s * R @ ma
+
+
+@dataclass(frozen=True, eq=False)
+class Registration:
+    """The reference registered onto a scan (scan frame).
+
+    Attributes
+    ----------
+    vertices : (n_r, 3) float64
+        The deformed reference.
+    landmarks : (L, 3) float64
+        The reference landmarks carried on the deformed reference, on the scan's surface.
+    rms : float
+        Root-mean-square point-to-plane distance of the kept pairs at the end (mm).
+    kept : float
+        Fraction of reference samples kept by the rejection tests at the end.
+    rotation : (3, 3) float64
+    scale : float
+        The similarity part of the registration (``vertices`` ≈ ``scale * rotation @ x``
+        + translation + a smooth displacement).
+    """
+
+    vertices: np.ndarray
+    landmarks: np.ndarray
+    rms: float
+    kept: float
+    rotation: np.ndarray
+    scale: float
+
+
+def _boundary(faces: np.ndarray, n: int, rings: int = 0) -> np.ndarray:
+    import scipy.sparse as sp
+
+    from mmbuild.geometry.topology import boundary_vertices
+
+    b = boundary_vertices(faces, n)
+    if rings > 0:
+        f = np.asarray(faces, dtype=np.int64)
+        i = np.concatenate([f[:, 0], f[:, 1], f[:, 2]])
+        j = np.concatenate([f[:, 1], f[:, 2], f[:, 0]])
+        A = sp.csr_matrix((np.ones(len(i)), (i, j)), shape=(n, n))
+        A = A + A.T
+        for _ in range(rings):
+            b = b | (A @ b.astype(np.float64) > 0)
+    return b
+
+
+def _appearance(colors) -> np.ndarray:
+    c = np.asarray(colors, dtype=np.float64)[:, :3]
+    lum = c @ np.array([0.299, 0.587, 0.114])
+    feat = np.stack([lum, c[:, 0] - c[:, 1], c[:, 2] - 0.5 * (c[:, 0] + c[:, 1])], axis=1)
+    sd = feat.std(axis=0)
+    return (feat - feat.mean(axis=0)) / np.where(sd > 1e-9, sd, 1.0)
+
+
+def register_to_scan(ref_vertices: np.ndarray, ref_faces: np.ndarray, ref_evecs: np.ndarray,
+                     lm_face: np.ndarray, lm_bary: np.ndarray, scan_vertices: np.ndarray,
+                     scan_faces: np.ndarray, init_points: np.ndarray, *, schedule=(3, 6, 10, 16, 24, 32),
+                     iterations: int = 4, samples: int = 3000, rigid_iterations: int = 6, seed: int = 0,
+                     smooth: float = 1e-3, scale: bool = False, margin: int = 2, ref_colors=None,
+                     scan_colors=None, color_weight: float = 3.0, scan_points: int = 15000,
+                     tangential: float = 0.1) -> Registration:
+    """Non-rigid registration of the reference onto a scan, started from a point map.
+
+    Parameters
+    ----------
+    ref_vertices : (n_r, 3) float64
+    ref_faces : (m_r, 3) int64
+    ref_evecs : (n_r, K) float64
+        The reference's Laplace–Beltrami eigenfunctions (displacement basis).
+    lm_face : (L,) int64
+    lm_bary : (L, 3) float64
+        The reference landmarks as barycentric points of reference faces.
+    scan_vertices : (n_s, 3) float64
+    scan_faces : (m_s, 3) int64
+    init_points : (n_r, 3) float64
+        Where the point map puts each reference vertex on the scan (scan frame); NaN rows
+        are ignored.
+    schedule : sequence of int
+        Eigenfunctions of the displacement in successive stages (coarse to fine); capped at K.
+    iterations : int
+        Closest-point iterations per stage.
+    samples : int
+        Reference and scan vertices sampled for the closest-point terms.
+    rigid_iterations : int
+        Rigid point-to-plane ICP iterations before the non-rigid stages.
+    seed : int
+    smooth : float
+        Tikhonov weight on the displacement coefficients, times their eigenvalue rank.
+    scale : bool
+        Fit a scale in the rigid stages (else rigid; the displacement takes up size).
+    margin : int
+        Rings of vertices along either mesh's boundary that take no closest-point pairs
+        (where the crops of two faces differ, points there would pull the face inwards).
+    ref_colors : (n_r, 3) float, optional
+    scan_colors : (n_s, 3) float, optional
+        Vertex colours: with both, closest points are sought in position and appearance
+        (each mesh's luminance and two chroma axes standardised over the mesh, so skin tone
+        and lighting do not matter; brows, lashes, eyes and lips do).
+    color_weight : float
+        Millimetres per standard deviation of the appearance features.
+    scan_points : int
+        Scan vertices (a random subset of denser scans) the reference samples are matched to.
+    tangential : float
+        Weight of the point-to-point term beside the point-to-plane one (which alone lets
+        the surfaces slide along each other).
+
+    Returns
+    -------
+    Registration
+    """
+    X = np.asarray(ref_vertices, dtype=np.float64)
+    V = np.asarray(scan_vertices, dtype=np.float64)
+    Phi = np.asarray(ref_evecs, dtype=np.float64)
+    n_r = len(X)
+    rng = np.random.default_rng(seed)
+    S = np.sort(rng.choice(n_r, size=min(samples, n_r), replace=False))
+    Q = np.sort(rng.choice(len(V), size=min(samples, len(V)), replace=False))
+    S2 = np.sort(rng.choice(n_r, size=min(2 * samples, n_r), replace=False))  # reverse targets
+    use_col = ref_colors is not None and scan_colors is not None and color_weight > 0
+    cX = _appearance(ref_colors) * color_weight if use_col else np.zeros((n_r, 0))
+    cV = _appearance(scan_colors) * color_weight if use_col else np.zeros((len(V), 0))
+    # closest points are sought among at most ``scan_points`` scan vertices (a random
+    # subset of a dense scan: the displacement is smooth, the landmarks are projected onto
+    # the full surface at the end)
+    T = np.sort(rng.choice(len(V), size=min(scan_points, len(V)), replace=False))
+    tree = cKDTree(np.hstack([V[T], cV[T]]))
+    nV = vertex_normals(V, scan_faces)
+    bV = _boundary(scan_faces, len(V), margin)
+    bX = _boundary(ref_faces, n_r, margin)
+
+    # 1. starts: a trimmed similarity from the map's dense correspondences, and a rigid fit of
+    #    the reference landmarks to where the map puts them (the better after ICP is kept)
+    init = np.asarray(init_points, dtype=np.float64)
+    ok = np.isfinite(init).all(axis=1)
+    idx = np.flatnonzero(ok)
+    w = np.ones(len(idx))
+    for _ in range(4):
+        R, s, t = similarity_fit(X[idx], init[idx], w, scale=scale)
+        r = np.linalg.norm(s * X[idx] @ R.T + t - init[idx], axis=1)
+        w = (r < max(2.5 * np.median(r), 1e-9)).astype(np.float64)
+    starts = [(R, s, t)]
+    corners = np.asarray(ref_faces)[lm_face]
+    lm_ref = np.einsum("lc,lcd->ld", np.asarray(lm_bary, dtype=np.float64), X[corners])
+    lm_map = np.einsum("lc,lcd->ld", np.asarray(lm_bary, dtype=np.float64), np.where(ok[:, None], init, np.nan)[corners])
+    good = np.isfinite(lm_map).all(axis=1)
+    if good.sum() >= 4:
+        starts.append(similarity_fit(lm_ref[good], lm_map[good], scale=scale))
+    def pairs(Y, nY):
+        # forward: reference samples -> scan; reverse: scan samples -> reference
+        d, j = tree.query(np.hstack([Y[S], cX[S]]))
+        j = T[j]
+        keep = ~bV[j] & ((nY[S] * nV[j]).sum(1) > 0.5)
+        rtree = cKDTree(np.hstack([Y[S2], cX[S2]]))
+        d2, i2 = rtree.query(np.hstack([V[Q], cV[Q]]))
+        i2 = S2[i2]
+        keep2 = ~bX[i2] & ((nY[i2] * nV[Q]).sum(1) > 0.5)
+        med = np.median(np.concatenate([d[keep], d2[keep2]])) if (keep.any() or keep2.any()) else 1.0
+        lim = max(3.0 * med, 1.0)
+        keep &= d < lim
+        keep2 &= d2 < lim
+        rows = np.concatenate([S[keep], i2[keep2]])
+        tgt = np.concatenate([V[j[keep]], V[Q[keep2]]])
+        nrm = np.concatenate([nV[j[keep]], nV[Q[keep2]]])  # the scan's tangent planes
+        gap = np.einsum("ij,ij->i", tgt - Y[rows], nrm)
+        return rows, tgt, nrm, keep.mean(), float(np.sqrt(np.mean(gap ** 2))) if gap.size else 0.0
+
+    # 2. rigid ICP, point-to-plane (linearised rotation) with point-to-point rows (weight 1
+    #    for the first half of the iterations: a wider basin, then ``tangential``)
+    def rigid(R, s, t):
+        Y = s * X @ R.T + t
+        R_all = R
+        for it in range(rigid_iterations):
+            rows, tgt, nrm, frac, rms = pairs(Y, vertex_normals(Y, ref_faces))
+            w_pp = 1.0 if it < rigid_iterations // 2 else tangential
+            p = Y[rows]
+            c = p.mean(axis=0)
+            A = np.hstack([np.cross(p - c, nrm), nrm])                    # (q, 6): rotation, translation
+            b = np.einsum("ij,ij->i", tgt - p, nrm)
+            # point-to-point rows: omega x (p - c) + tau = tgt - p, i.e. [-(p - c)x, I]
+            q_ = p - c
+            P3 = np.zeros((len(p), 3, 6))
+            P3[:, 0, 1], P3[:, 0, 2] = q_[:, 2], -q_[:, 1]
+            P3[:, 1, 0], P3[:, 1, 2] = -q_[:, 2], q_[:, 0]
+            P3[:, 2, 0], P3[:, 2, 1] = q_[:, 1], -q_[:, 0]
+            P3[:, :, 3:] = np.eye(3)
+            P3 = P3.reshape(-1, 6)
+            H = A.T @ A + w_pp * P3.T @ P3
+            H += 1e-9 * np.trace(H) * np.eye(6)
+            x = np.linalg.solve(H, A.T @ b + w_pp * P3.T @ (tgt - p).ravel())
+            w_, tau = x[:3], x[3:]
+            th = np.linalg.norm(w_)
+            K = np.array([[0, -w_[2], w_[1]], [w_[2], 0, -w_[0]], [-w_[1], w_[0], 0]]) / (th or 1.0)
+            dR = np.eye(3) + np.sin(th) * K + (1 - np.cos(th)) * K @ K
+            Y = (Y - c) @ dR.T + c + tau
+            R_all = dR @ R_all
+        rows, tgt, nrm, frac, rms = pairs(Y, vertex_normals(Y, ref_faces))
+        d_pp = np.linalg.norm(tgt - Y[rows], axis=1)
+        score = float(np.sqrt(np.mean(d_pp ** 2))) / max(frac, 1e-3)  # closer and more overlap is better
+        return score, Y, R_all, s
+
+    tried = [rigid(*st) for st in starts]
+    _, Y, R_all, s_all = min(tried, key=lambda x: x[0])
+    # 3. smooth non-rigid displacement in the reference's eigenfunctions, coarse to fine:
+    #    point-to-plane on the scan's tangent planes plus ``tangential`` point-to-point
+    base = Y
+    K_ = Phi.shape[1]
+    D = np.zeros((0, 3))
+    for k in schedule:
+        k = min(int(k), K_)
+        D = np.vstack([D, np.zeros((k - len(D), 3))])[:k]
+        for _ in range(iterations):
+            Y = base + Phi[:, :k] @ D
+            rows, tgt, nrm, frac, rms = pairs(Y, vertex_normals(Y, ref_faces))
+            A = Phi[rows, :k]
+            r = tgt - base[rows]
+            # unknowns vec(D) ordered (x coefficients, y coefficients, z coefficients)
+            An = np.hstack([A * nrm[:, :1], A * nrm[:, 1:2], A * nrm[:, 2:]])      # (q, 3k)
+            bn = np.einsum("ij,ij->i", r, nrm)
+            G = An.T @ An
+            G0 = A.T @ A
+            G[:k, :k] += tangential * G0
+            G[k:2 * k, k:2 * k] += tangential * G0
+            G[2 * k:, 2 * k:] += tangential * G0
+            rhs = An.T @ bn + tangential * (A.T @ r).T.ravel()
+            reg = smooth * np.trace(G) / (3 * k) * np.tile(np.arange(k, dtype=np.float64), 3)
+            D = np.linalg.solve(G + np.diag(reg), rhs).reshape(3, k).T
+    Y = base + Phi[:, :len(D)] @ D
+    rows, tgt, nrm, frac, rms = pairs(Y, vertex_normals(Y, ref_faces))
+    lm = np.einsum("lc,lcd->ld", np.asarray(lm_bary, dtype=np.float64), Y[np.asarray(ref_faces)[lm_face]])
+    on_surface = closest_points(V, scan_faces, lm)[0]
+    return Registration(vertices=Y, landmarks=on_surface, rms=float(rms), kept=float(frac), rotation=R_all,
+                        scale=float(s_all))

@@ -1,0 +1,376 @@
+"""Landmarks for scans that have none, through functional maps ("Functional Faces").
+
+Every scan gets a Laplace–Beltrami basis (cached on disk) and the face-specific
+candidate functions of :func:`mmbuild.correspond.descriptors.candidate_functions` (curvature,
+shape index, boundary distance, HKS, WKS, texture colour and ICA channels...). A
+functional map from each scan to a landmarked reference — pairwise (equation 8
+with the orientation-preserving term, so left and right are never swapped) or
+groupwise over the whole collection (equations 2 and 5: every cycle is the
+identity by construction), optionally orthonormal — is converted to a point map
+by nearest neighbours in the spectral embedding and refined by ZoomOut. The
+reference's landmarks are then carried to every scan; :mod:`mmbuild.build`
+uses them exactly like hand-placed landmarks.
+
+Directions follow :mod:`mmbuild.correspond.fmaps`: ``C_rs`` maps functions on scan ``s`` to
+functions on the reference ``r``; ``p2p_rs[i]`` is the vertex of scan ``s``
+matched to vertex ``i`` of the reference.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+from functools import lru_cache
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from mmbuild.correspond.fmaps.pairwise import descriptor_coefficients, pairwise_map
+from mmbuild.correspond.fmaps.groupwise import groupwise_maps
+from mmbuild.correspond.fmaps.pointmaps import p2p_from_fmap
+from mmbuild.correspond.fmaps.refine import zoomout
+from mmbuild.correspond.descriptors import candidate_functions
+from mmbuild.geometry.laplacian import Eigenbasis, cached_eigenbasis
+from mmbuild.errors import InputError
+from mmbuild.mesh import TexturedMesh, closest_points
+
+__all__ = ["Spectrum", "spectrum", "lifted_evecs", "LandmarkTransfer", "transfer_landmarks", "shipped_reference",
+           "SHIPPED_REFERENCE_NAME"]
+
+log = logging.getLogger(__name__)
+
+#: Bumped when the transferred landmarks change for the same inputs (build caches key on it).
+CORRESPOND_VERSION = 2
+
+#: Every n-th HKS time and WKS energy used by the maps (see ``transfer_landmarks``).
+SPECTRAL_EVERY = (3, 10)
+
+#: Pull of the groupwise maps towards the orientation-aware pairwise maps (see
+#: :func:`mmbuild.correspond.fmaps.groupwise.groupwise_maps` ``maps_prior``).
+GROUP_MAPS_WEIGHT = 0.01
+
+#: Eigenfunctions of the reference's displacement in the stages of the extrinsic registration
+#: (:func:`mmbuild.correspond.register.register_to_scan`). Measured on 5 hard ICT scans (landmark error
+#: before the build): up to 32 / 60: 3.88 / 3.59 mm from true correspondences.
+REGISTER_SCHEDULE = (3, 6, 10, 16, 24, 32, 45, 60)
+
+#: Millimetres per standard deviation of appearance in the registration's closest points:
+#: measured (5 hard ICT scans, from the maps) 1.5 / 3 / 6 mm: 4.99 / 3.88 / 3.22 mm landmark error.
+COLOR_WEIGHT = 6.0
+
+#: Vertices of the shipped reference face (:func:`shipped_reference`).
+SHIPPED_REFERENCE_VERTICES = 8000
+
+#: Vertex count of the decimated copies the spectral work runs on (see ``spectrum``); ``None``
+#: (default): the full scans. 8000 makes the spectral work ~8k-vertex whatever the scan
+#: (1.1-2 s per scan) but raised the maps' landmark error on 6 hard ICT scans 5.16 -> 5.54 mm.
+DECIMATE_TO = None
+
+
+#: Name (and ``source``) of the landmarked reference face that comes with the package.
+SHIPPED_REFERENCE_NAME = "mmbuild-mean-face"
+
+
+@lru_cache(maxsize=1)
+def _shipped_reference() -> TexturedMesh:
+    from mmbuild.datasets.synth.faces import make_face
+
+    face = make_face(n_vertices=SHIPPED_REFERENCE_VERTICES, seed=20261218, texture_size=512,
+                     name=SHIPPED_REFERENCE_NAME)
+    return face.mesh.replace(source=f"<{SHIPPED_REFERENCE_NAME}: synthetic mean face, mmbuild.datasets.synth>")
+
+
+def shipped_reference() -> TexturedMesh:
+    """The landmarked reference face that comes with the package.
+
+    The built-in synthetic mean face (:func:`mmbuild.datasets.synth.faces.make_face` with no identity or
+    expression, unposed: y up, facing +z, millimetres), remeshed to about
+    ``SHIPPED_REFERENCE_VERTICES`` vertices, textured, with its 68 iBUG landmarks; generated
+    deterministically on first use (about a second) and kept for the process. Used by a
+    build in which no scan has landmarks.
+
+    Returns
+    -------
+    TexturedMesh
+        ``name`` is :data:`SHIPPED_REFERENCE_NAME`; a fresh copy each call (arrays shared,
+        never to be modified).
+    """
+    return _shipped_reference().replace()
+
+
+@dataclass(frozen=True, eq=False)
+class Spectrum:
+    """A scan's spectral description.
+
+    Attributes
+    ----------
+    basis : Eigenbasis
+    F : (n, p) float64
+        Candidate functions (columns normalised), landmark functions excluded.
+    names : list of str
+        Column names of ``F``.
+    mesh : TexturedMesh or None
+        The mesh the basis and functions live on: a decimated copy of the scan
+        (:func:`mmbuild.correspond.register.decimate`), or ``None`` for the scan itself.
+    labels : (n,) int64 or None
+        With ``mesh``: the vertex of the copy each scan vertex was merged into (-1: none).
+    """
+
+    basis: Eigenbasis
+    F: np.ndarray
+    names: list
+    mesh: TexturedMesh | None = None
+    labels: np.ndarray | None = None
+
+
+def spectrum(mesh: TexturedMesh, *, k: int = 60, cache_dir=None, use_texture: bool = True,
+             decimate_to: int | None = DECIMATE_TO) -> Spectrum:
+    """Basis and candidate functions of a scan (landmarks are not used, so a landmarked
+    reference and unlandmarked scans get the same functions).
+
+    Parameters
+    ----------
+    mesh : TexturedMesh
+    k : int
+        Eigenpairs (the maps use the first 30; ZoomOut grows towards ``k``).
+    cache_dir : path-like, optional
+        Eigenbasis cache (see :func:`mmbuild.geometry.laplacian.cached_eigenbasis`).
+    use_texture : bool
+    decimate_to : int or None
+        Meshes with more than 1.25 times this many vertices are decimated to about this
+        many first (:func:`mmbuild.correspond.register.decimate`); the spectral work then costs the
+        same whatever the scan's density, and :func:`transfer_landmarks` refines the
+        landmarks on the full scan. ``None``: never.
+
+    Returns
+    -------
+    Spectrum
+    """
+    work = labels = None
+    if decimate_to is not None and mesh.n_vertices > 1.25 * decimate_to:
+        from mmbuild.correspond.register import decimate
+
+        dec = decimate(mesh, decimate_to)
+        work, labels = dec.mesh, dec.labels
+    m = mesh if work is None else work
+    basis = cached_eigenbasis(m.vertices, m.faces, k=k, cache_dir=cache_dir)
+    names, F = candidate_functions(m.replace(landmarks=None), basis, use_texture=use_texture)
+    return Spectrum(basis=basis, F=F, names=list(names), mesh=work, labels=labels)
+
+
+def lifted_evecs(mesh: TexturedMesh, *, k: int = 60, cache_dir=None,
+                 decimate_to: int | None = DECIMATE_TO) -> np.ndarray:
+    """The Laplace–Beltrami eigenvectors that :func:`spectrum` uses for ``mesh``, one row per
+    vertex of ``mesh`` itself: on a decimated copy, each vertex takes the row of the copy's
+    vertex it was merged into. Functional maps from :func:`transfer_landmarks` (``C_rs``) act
+    on these.
+
+    Parameters
+    ----------
+    mesh : TexturedMesh
+    k : int
+    cache_dir : path-like, optional
+    decimate_to : int or None
+        As in :func:`spectrum`.
+
+    Returns
+    -------
+    (n, k) float64
+    """
+    if decimate_to is None or mesh.n_vertices <= 1.25 * decimate_to:
+        return cached_eigenbasis(mesh.vertices, mesh.faces, k=k, cache_dir=cache_dir).evecs
+    from mmbuild.correspond.register import decimate
+
+    dec = decimate(mesh, decimate_to)
+    e = cached_eigenbasis(dec.mesh.vertices, dec.mesh.faces, k=k, cache_dir=cache_dir).evecs
+    return e[np.where(dec.labels < 0, 0, dec.labels)]
+
+
+def _colors(mesh: TexturedMesh):
+    from mmbuild.correspond.descriptors import vertex_texture
+
+    return vertex_texture(mesh) if (mesh.has_texture or mesh.vertex_colors is not None) else None
+
+
+def _spectral_kept(name: str, every: tuple) -> bool:
+    for prefix, step in zip(("hks_", "wks_"), every):
+        if name.startswith(prefix) and name[len(prefix):].isdigit():
+            return int(name[len(prefix):]) % max(int(step), 1) == 0
+    return True
+
+
+def _common(spectra, every=(1, 1)):
+    names = [n for n in spectra[0].names if all(n in s.names for s in spectra[1:]) and _spectral_kept(n, every)]
+    if not names:
+        raise InputError("spectra", "the scans share no candidate function")
+    return names, [s.F[:, [s.names.index(n) for n in names]] for s in spectra]
+
+
+@dataclass(frozen=True, eq=False)
+class LandmarkTransfer:
+    """Landmarks carried from the reference to one scan.
+
+    Attributes
+    ----------
+    landmarks : (L, 3) float64
+        Positions on the scan's surface (scan frame): each reference landmark's
+        barycentric coordinates applied to the matches of its triangle's corners.
+    vertex_ids : (L,) int64
+        The scan vertex nearest each transferred landmark.
+    C_rs : (k, k) float64
+        Functional map: functions on the scan -> functions on the reference (in the bases
+        of the meshes the spectral work ran on: ``Spectrum.mesh`` where decimated).
+    p2p_rs : (n_r,) int64
+        ``p2p_rs[i]`` = scan vertex matched to reference vertex ``i``.
+    """
+
+    landmarks: np.ndarray
+    vertex_ids: np.ndarray
+    C_rs: np.ndarray
+    p2p_rs: np.ndarray
+
+
+def transfer_landmarks(reference: TexturedMesh, scans: list, *, k: int = 30, k_basis: int = 60,
+                       mode: str = "pairwise", orthonormal: bool = False, refine: bool | None = None,
+                       zoom_step: int = 5, zoom_samples: int | None = 10000, spectral_every=SPECTRAL_EVERY,
+                       extrinsic: bool = False, cache_dir=None, spectra: list | None = None) -> list:
+    """Carry the reference's landmarks to scans without landmarks.
+
+    Parameters
+    ----------
+    reference : TexturedMesh
+        With ``landmarks`` (L, 3).
+    scans : list of TexturedMesh
+    k : int
+        Functional map size.
+    k_basis : int
+        Eigenpairs computed per scan (ZoomOut refines up to this size).
+    mode : {"pairwise", "groupwise"}
+        Each scan against the reference, or all scans together (cycle-consistent).
+    orthonormal : bool
+        Groupwise maps on the product of orthogonal groups (section 3.2).
+    refine : bool, optional
+        ZoomOut refinement of each map (default: on without ``extrinsic``, off with it: on
+        6 hard ICT scans the registration from the raw maps gave 3.07 mm landmark error,
+        from ZoomOut-refined maps 3.24 mm, at 1.3x the time). Measured on synthetic faces:
+        pairwise landmark error 3.1 -> 2.6 mm at 3-5x the cost, groupwise 8.4 -> 3.1 mm
+        (their raw maps are less accurate); in a build with one landmarked reference
+        and 10 functional-map scans it lowers the model's error from 0.98 to 0.92 mm.
+    zoom_step : int
+        ZoomOut growth of ``k`` per iteration.
+    zoom_samples : int or None
+        ZoomOut iterates on this many random vertices of each larger mesh (the final
+        point map is dense); ``None``: all vertices.
+    spectral_every : (int, int)
+        Use every n-th HKS time and WKS energy of the candidate functions. The 30 HKS and
+        100 WKS columns, smooth in time / energy and nearly redundant, otherwise outnumber
+        the face-specific functions 130 to 15: measured landmark error with all / every
+        (3, 10): ICT-FaceKit 5.38 / 4.89 mm, synthetic faces 2.51 / 2.54 mm.
+    extrinsic : bool
+        Refine the landmarks by registering the reference onto each scan, started from the
+        point map (:func:`mmbuild.correspond.register.register_to_scan`). Off by default: on 6 hard
+        ICT scans it lowered the landmark error before alignment (5.5 -> 3.1-3.3 mm), but in
+        the 20-scan benchmark build (examples/bench_no_landmarks.py) some registrations
+        failed and the model's spread grew to 5.3 mm.
+    cache_dir : path-like, optional
+    spectra : list of Spectrum, optional
+        Precomputed (:func:`spectrum`), ``[reference] + scans`` in order.
+
+    Returns
+    -------
+    list of LandmarkTransfer
+        One per scan, in order.
+    """
+    if reference.landmarks is None:
+        raise InputError(reference.source, "the reference needs landmarks to transfer")
+    if mode not in ("pairwise", "groupwise"):
+        raise InputError("mode", f"must be 'pairwise' or 'groupwise', got {mode!r}")
+    if orthonormal and mode != "groupwise":
+        raise InputError("orthonormal", "applies to groupwise maps (use mode='groupwise')")
+    if refine is None:
+        refine = not extrinsic
+    full = [reference] + list(scans)
+    if spectra is None:
+        spectra = [spectrum(m, k=k_basis, cache_dir=cache_dir) for m in full]
+    if len(spectra) != len(full):
+        raise InputError("spectra", f"needs one Spectrum per mesh ({len(full)}), got {len(spectra)}")
+    meshes = [m if sp_.mesh is None else sp_.mesh for m, sp_ in zip(full, spectra)]
+    names, Fs = _common(spectra, spectral_every)
+    log.info("functional maps on %d common functions", len(names))
+    # each reference landmark as a point on a reference triangle: carried to the scan by
+    # the barycentric mean of its corners' matches (no snapping to the nearest vertex on
+    # either mesh), projected back onto the scan's surface
+    ref_w = meshes[0]
+    _, lm_face, lm_bary = closest_points(ref_w.vertices, ref_w.faces, reference.landmarks)
+    lm_corners = ref_w.faces[lm_face]
+    B = [s.basis for s in spectra]
+
+    pairwise = [pairwise_map(B[j].evals, B[j].evecs, B[j].mass, Fs[j], B[0].evals, B[0].evecs, B[0].mass,
+                             Fs[0], k=k, faces_1=meshes[j].faces, faces_2=ref_w.faces)
+                for j in range(1, len(meshes))]
+    if mode == "groupwise":
+        # The groupwise objective has no orientation term, and face descriptors are
+        # symmetric: break the left/right symmetry with the reference's lateral coordinate
+        # (from its landmarks), carried to every scan by its orientation-aware pairwise map,
+        # and keep the latent maps near those pairwise maps (without that pull, measured on
+        # 4 synthetic faces: 9.7 mm mean landmark error, 30 of 176 lateral landmarks on the
+        # wrong side; with it 2.6 mm, none).
+        from mmbuild.uv.placement import place
+
+        x_ref = place(reference).apply(ref_w.vertices)[:, 0]
+        x_ref = (x_ref - x_ref.mean()) / (x_ref.std() or 1.0)
+        a_ref = B[0].project(x_ref)[:k]
+        lateral = [x_ref] + [B[j].evecs[:, :k] @ (pairwise[j - 1].T @ a_ref) for j in range(1, len(meshes))]
+        Fs_g = [np.column_stack([F] + [x] * 4) for F, x in zip(Fs, lateral)]
+        coefs = [descriptor_coefficients(b.evecs, b.mass, F, k=k) for b, F in zip(B, Fs_g)]
+        prior = np.stack([np.eye(k)] + [C[:k, :k] for C in pairwise])
+        maps = groupwise_maps([b.evals for b in B], coefs, k=k, orthonormal=orthonormal, reference=0,
+                              maps_prior=prior, maps_weight=GROUP_MAPS_WEIGHT)
+        C_list = [maps.C(0, j) for j in range(1, len(meshes))]
+    else:
+        C_list = pairwise
+    ref_colors = ref_w.vertex_colors if spectra[0].mesh is not None else _colors(reference)
+    out = []
+    for j, C in enumerate(C_list, start=1):
+        if refine:
+            big = zoom_samples is not None and max(len(B[j].evecs), len(B[0].evecs)) > zoom_samples
+            r = zoomout(C, B[j].evecs, B[0].evecs, B[0].mass, step=zoom_step,
+                        k_final=min(k_basis, B[j].evecs.shape[1], B[0].evecs.shape[1]),
+                        n_samples=zoom_samples if big else None, faces_1=meshes[j].faces,
+                        faces_2=ref_w.faces)
+            C, p2p = r.C_21, r.p2p_21
+        else:
+            p2p = p2p_from_fmap(C, B[j].evecs[:, :C.shape[1]], B[0].evecs[:, :C.shape[0]],
+                                faces_1=meshes[j].faces, faces_2=ref_w.faces)
+        p2p = np.asarray(p2p, dtype=np.int64)
+        v = meshes[j].vertices
+        scan = full[j]
+        if extrinsic:
+            from mmbuild.correspond.register import register_to_scan
+
+            reg = register_to_scan(ref_w.vertices, ref_w.faces, B[0].evecs, lm_face, lm_bary,
+                                   scan.vertices, scan.faces, v[p2p], ref_colors=ref_colors,
+                                   scan_colors=_colors(scan), color_weight=COLOR_WEIGHT,
+                                   schedule=[q for q in REGISTER_SCHEDULE if q <= B[0].evecs.shape[1]])
+            log.debug("%s: registered, rms %.2f mm, %.0f %% kept", scan.name, reg.rms, 100 * reg.kept)
+            on_surface, moved = reg.landmarks, reg.vertices
+            sR = reg.scale * reg.rotation
+        else:
+            mean = np.einsum("lc,lcd->ld", lm_bary, v[p2p[lm_corners]])
+            on_surface = closest_points(scan.vertices, scan.faces, mean)[0]
+            moved, sR = v[p2p], None
+        # the dense point map between the full meshes: each full reference vertex goes where
+        # its decimated vertex went (plus its offset, turned with the registration), then to
+        # the nearest scan vertex
+        if spectra[0].labels is None and spectra[j].mesh is None and not extrinsic:
+            p2p_full = p2p
+        else:
+            lab = np.arange(reference.n_vertices) if spectra[0].labels is None else spectra[0].labels
+            lab = np.where(lab < 0, 0, lab)
+            pos = moved[lab]
+            if sR is not None:
+                pos = pos + (reference.vertices - ref_w.vertices[lab]) @ sR.T
+            p2p_full = cKDTree(scan.vertices).query(pos)[1].astype(np.int64)
+        ids = cKDTree(scan.vertices).query(on_surface)[1].astype(np.int64)
+        out.append(LandmarkTransfer(landmarks=on_surface, vertex_ids=ids, C_rs=C, p2p_rs=p2p_full))
+    return out

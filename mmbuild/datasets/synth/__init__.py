@@ -1,0 +1,28 @@
+"""Synthetic faces with known correspondence: an analytic surface over a cylinder-like
+(s, t) domain, a procedural skin texture, and meshes triangulated at any density.
+"""
+
+from mmbuild.datasets.synth.surface import (  # noqa: F401
+    IDENTITY_NAMES,
+    EXPRESSION_NAMES,
+    N_IDENTITY,
+    N_EXPRESSION,
+    S_LIMIT,
+    T_RANGE,
+    LANDMARK_ST,
+    s_limit,
+    in_domain,
+    evaluate,
+    surface_normals)
+from mmbuild.datasets.synth.texture import texture_color  # noqa: F401
+from mmbuild.datasets.synth.faces import (  # noqa: F401
+    SynthFace,
+    inner_lip_lines,
+    resolve_pose,
+    random_identity,
+    random_expression,
+    random_pose,
+    make_face,
+    make_database)
+
+__all__ = ['IDENTITY_NAMES', 'EXPRESSION_NAMES', 'N_IDENTITY', 'N_EXPRESSION', 'S_LIMIT', 'T_RANGE', 'LANDMARK_ST', 's_limit', 'in_domain', 'evaluate', 'surface_normals', 'texture_color', 'SynthFace', 'inner_lip_lines', 'resolve_pose', 'random_identity', 'random_expression', 'random_pose', 'make_face', 'make_database']

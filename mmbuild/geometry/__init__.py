@@ -1,0 +1,2 @@
+"""Mesh geometry: topology, the cotangent Laplacian and its eigenbasis, curvature, geodesics.
+"""

@@ -1,0 +1,329 @@
+"""Cylindrical and spherical unwrapping of placed meshes ("Optimal UV spaces", section 3).
+
+Coordinates of a placed point ``(x, y, z)``:
+
+* cylindrical: angle ``θ = atan2(x, z)`` (0 straight ahead, positive towards
+  ``+x``, the viewer's right), height ``y``, radial distance ``sqrt(x² + z²)``;
+* spherical: azimuth ``φ = atan2(x, z)``, elevation ``ε = π/2 - arccos(y / r)``
+  (the paper's polar angle measured from the equator, positive up), radial
+  distance ``r = |x|``.
+
+The paper writes ``φ = atan(-x/z)``; mmbuild uses ``+x`` so that in both
+projections ``u`` grows to the image's right for a face looking down ``+z``
+(the image is then not mirrored). Both discontinuities (``θ = ±π`` and the
+poles) lie at the back / top of the head.
+
+A :class:`UVLayout` maps these to normalised texture coordinates
+``(u, v) ∈ [0, 1]²`` (``v`` up; the image row 0 is ``v = 1``), and
+:func:`unwrap` turns a mesh into a *triangle soup in UV* ready for the
+rasteriser: triangles crossing the seam are split by duplication (one copy
+shifted by ``+2π``, one by ``-2π``: the image border clips each), and
+triangles that straddle a pole are dropped.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+
+import numpy as np
+
+from mmbuild.errors import InputError
+
+__all__ = ["uv_to_pixel", "pixel_to_uv", "UVLayout", "UVTriangles", "project", "auto_layout", "unwrap"]
+
+log = logging.getLogger(__name__)
+
+PROJECTIONS = ("cylindrical", "spherical")
+
+
+def _check_projection(projection: str) -> None:
+    if projection not in PROJECTIONS:
+        raise ValueError(f"projection must be one of {PROJECTIONS}, got {projection!r}")
+
+
+def project(points: np.ndarray, projection: str) -> np.ndarray:
+    """Cylindrical or spherical coordinates of placed points.
+
+    Parameters
+    ----------
+    points : (k, 3) float64
+        Placed points (axis / centre at the origin, y up, face towards +z).
+    projection : {"cylindrical", "spherical"}
+
+    Returns
+    -------
+    (k, 3) float64
+        Columns ``(angle [rad], height [mm] or elevation [rad], radial distance)``.
+    """
+    _check_projection(projection)
+    p = np.asarray(points, dtype=np.float64)
+    if p.ndim != 2 or p.shape[1] != 3:
+        raise ValueError(f"points must have shape (k, 3), got {p.shape}")
+    x, y, z = p[:, 0], p[:, 1], p[:, 2]
+    angle = np.arctan2(x, z)
+    if projection == "cylindrical":
+        return np.stack([angle, y, np.hypot(x, z)], axis=1)
+    r = np.linalg.norm(p, axis=1)
+    elevation = np.pi / 2 - np.arccos(np.clip(np.divide(y, r, out=np.zeros_like(y), where=r > 0), -1, 1))
+    return np.stack([angle, elevation, r], axis=1)
+
+
+@dataclass(frozen=True)
+class UVLayout:
+    """The part of the projection's coordinate plane that fills the UV image.
+
+    Attributes
+    ----------
+    projection : {"cylindrical", "spherical"}
+    u_range : (float, float)
+        Angle range in radians, left to right.
+    v_range : (float, float)
+        Height range (cylindrical, scan units) or elevation range (spherical,
+        radians), bottom to top.
+    """
+
+    projection: str
+    u_range: tuple
+    v_range: tuple
+
+    def __post_init__(self):
+        _check_projection(self.projection)
+        for name in ("u_range", "v_range"):
+            lo, hi = getattr(self, name)
+            if not (np.isfinite(lo) and np.isfinite(hi) and hi > lo):
+                raise ValueError(f"{name} must be an increasing pair of finite numbers, got {(lo, hi)}")
+            object.__setattr__(self, name, (float(lo), float(hi)))
+
+    def to_uv(self, coords: np.ndarray) -> np.ndarray:
+        """Projection coordinates ``(k, ≥2)`` to normalised ``(u, v)`` ``(k, 2)``."""
+        c = np.asarray(coords, dtype=np.float64)
+        (u0, u1), (v0, v1) = self.u_range, self.v_range
+        return np.stack([(c[:, 0] - u0) / (u1 - u0), (c[:, 1] - v0) / (v1 - v0)], axis=1)
+
+    def from_uv(self, uv: np.ndarray) -> np.ndarray:
+        """Normalised ``(u, v)`` ``(k, 2)`` back to projection coordinates ``(k, 2)``."""
+        c = np.asarray(uv, dtype=np.float64)
+        (u0, u1), (v0, v1) = self.u_range, self.v_range
+        return np.stack([u0 + c[:, 0] * (u1 - u0), v0 + c[:, 1] * (v1 - v0)], axis=1)
+
+    def uv_to_pixel(self, uv: np.ndarray, size) -> np.ndarray:
+        """:func:`uv_to_pixel` (the same for every layout)."""
+        return uv_to_pixel(uv, size)
+
+    def pixel_to_uv(self, xy: np.ndarray, size) -> np.ndarray:
+        """:func:`pixel_to_uv` (the same for every layout)."""
+        return pixel_to_uv(xy, size)
+
+    def to_dict(self) -> dict:
+        return {"projection": self.projection, "u_range": list(self.u_range), "v_range": list(self.v_range)}
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "UVLayout":
+        return cls(d["projection"], tuple(d["u_range"]), tuple(d["v_range"]))
+
+
+def auto_layout(vertices: np.ndarray, projection: str, *, landmarks: np.ndarray | None = None,
+                margin: float = 0.12, forehead: float = 0.45) -> UVLayout:
+    """Choose UV ranges so the face fills the image.
+
+    With landmarks, the ranges cover the landmarks' angular and vertical extent,
+    padded by ``margin`` of that extent on each side and by ``forehead`` of the
+    vertical extent above (landmarks stop at the brows), then widened to equal
+    surface extent in both directions (square pixels at the landmarks' mean
+    radius). Without landmarks the full angular range ``[-π, π]`` and the whole
+    height (cylindrical) or ``[-π/2, π/2]`` (spherical) are used.
+
+    Parameters
+    ----------
+    vertices : (n, 3) float64
+        Placed vertices.
+    projection : {"cylindrical", "spherical"}
+    landmarks : (L, 3) float64, optional
+        Placed landmarks.
+    margin, forehead : float
+        Padding fractions (see above).
+
+    Returns
+    -------
+    UVLayout
+    """
+    _check_projection(projection)
+    if landmarks is None:
+        if projection == "cylindrical":
+            y = np.asarray(vertices)[:, 1]
+            pad = 0.01 * (y.max() - y.min())
+            return UVLayout(projection, (-np.pi, np.pi), (y.min() - pad, y.max() + pad))
+        return UVLayout(projection, (-np.pi, np.pi), (-np.pi / 2, np.pi / 2))
+    c = project(landmarks, projection)
+    a0, a1 = c[:, 0].min(), c[:, 0].max()
+    h0, h1 = c[:, 1].min(), c[:, 1].max()
+    da, dh = a1 - a0, h1 - h0
+    a0, a1 = a0 - margin * da, a1 + margin * da
+    h0, h1 = h0 - margin * dh, h1 + (margin + forehead) * dh
+    # Square pixels: equal surface extent along u and v.
+    r = float(np.median(c[:, 2]))
+    su = (a1 - a0) * (r if projection == "cylindrical" else 1.0)
+    sv = h1 - h0
+    if su < sv:
+        grow = (sv / (r if projection == "cylindrical" else 1.0) - (a1 - a0)) / 2
+        a0, a1 = a0 - grow, a1 + grow
+    else:
+        grow = (su - sv) / 2
+        h0, h1 = h0 - grow, h1 + grow
+    a0, a1 = max(a0, -np.pi), min(a1, np.pi)
+    if projection == "spherical":
+        h0, h1 = max(h0, -np.pi / 2), min(h1, np.pi / 2)
+    return UVLayout(projection, (a0, a1), (h0, h1))
+
+
+@dataclass(frozen=True)
+class UVTriangles:
+    """A mesh unwrapped into UV: a triangle soup for the rasteriser.
+
+    Attributes
+    ----------
+    corners : (T, 3, 2) float64
+        Normalised ``(u, v)`` of each soup triangle's corners (may leave ``[0, 1]``:
+        the rasteriser clips).
+    depth : (T, 3) float64
+        Radial distance at each corner (the rasteriser keeps the largest: the
+        outermost surface).
+    face_ids : (T,) int64
+        Index of the mesh face each soup triangle comes from (seam-split faces
+        appear twice).
+    vertex_uv : (n, 3) float64
+        Projection coordinates ``(angle, height/elevation, radius)`` per vertex
+        (before seam handling) — use ``layout.to_uv`` for normalised UVs.
+    fold_fraction : float
+        Fraction of the faces inside the layout whose UV orientation is reversed
+        (the projection folds there: nostrils, ears, eye sockets, under the chin).
+    dropped : int
+        Faces dropped because they straddle a pole or have a corner on the axis.
+    layout : UVLayout
+    """
+
+    corners: np.ndarray
+    depth: np.ndarray
+    face_ids: np.ndarray
+    vertex_uv: np.ndarray
+    fold_fraction: float
+    dropped: int
+    layout: UVLayout
+
+
+def unwrap(vertices: np.ndarray, faces: np.ndarray, layout: UVLayout) -> UVTriangles:
+    """Unwrap placed vertices into a UV triangle soup.
+
+    Parameters
+    ----------
+    vertices : (n, 3) float64
+        Placed vertices (see :mod:`mmbuild.uv.placement`).
+    faces : (m, 3) int64
+    layout : UVLayout
+
+    Returns
+    -------
+    UVTriangles
+    """
+    v = np.asarray(vertices, dtype=np.float64)
+    f = np.asarray(faces, dtype=np.int64)
+    if v.ndim != 2 or v.shape[1] != 3:
+        raise ValueError(f"vertices must have shape (n, 3), got {v.shape}")
+    if f.ndim != 2 or f.shape[1] != 3:
+        raise ValueError(f"faces must have shape (m, 3), got {f.shape}")
+    coords = project(v, layout.projection)
+    tri = coords[f]  # (m, 3, 3)
+    ang = tri[:, :, 0]
+    rad = tri[:, :, 2]
+    on_axis = (rad <= 1e-12 * max(1.0, float(rad.max()))).any(axis=1)
+    span = ang.max(axis=1) - ang.min(axis=1)
+    crosses = span > np.pi
+    # A seam triangle becomes continuous when its negative angles are lifted by 2π;
+    # if that still spans more than π it winds around a pole: drop it.
+    lifted = np.where(ang < 0, ang + 2 * np.pi, ang)
+    pole = crosses & ((lifted.max(1) - lifted.min(1)) > np.pi)
+    keep_plain = ~crosses & ~on_axis
+    seam = crosses & ~pole & ~on_axis
+
+    plain_ang = ang[keep_plain]
+    seam_hi = lifted[seam]                # copy near +π
+    seam_lo = seam_hi - 2 * np.pi         # copy near -π
+    soup_ang = np.concatenate([plain_ang, seam_hi, seam_lo])
+    soup_h = np.concatenate([tri[keep_plain, :, 1], tri[seam, :, 1], tri[seam, :, 1]])
+    soup_r = np.concatenate([rad[keep_plain], rad[seam], rad[seam]])
+    ids = np.concatenate([np.flatnonzero(keep_plain), np.flatnonzero(seam), np.flatnonzero(seam)])
+
+    (u0, u1), (v0, v1) = layout.u_range, layout.v_range
+    corners = np.stack([(soup_ang - u0) / (u1 - u0), (soup_h - v0) / (v1 - v0)], axis=2)
+
+    # Fold detection on the faces that land in the image.
+    e1 = corners[:, 1] - corners[:, 0]
+    e2 = corners[:, 2] - corners[:, 0]
+    signed = e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0]
+    inside = ((corners.max(axis=1) >= 0) & (corners.min(axis=1) <= 1)).all(axis=1)
+    n_in = int(np.count_nonzero(inside))
+    fold = float(np.count_nonzero(inside & (signed < 0)) / n_in) if n_in else 0.0
+    dropped = int(np.count_nonzero(pole | on_axis))
+    if dropped:
+        log.debug("unwrap dropped %d faces at the poles / on the axis", dropped)
+    return UVTriangles(corners=corners, depth=soup_r, face_ids=ids, vertex_uv=coords,
+                       fold_fraction=fold, dropped=dropped, layout=layout)
+
+
+def _image_shape(shape) -> tuple[int, int]:
+    try:
+        H, W = (int(v) for v in tuple(shape)[:2])
+    except (TypeError, ValueError):
+        raise InputError("shape", f"must be (H, W), got {shape!r}") from None
+    if H < 1 or W < 1:
+        raise InputError("shape", f"must be positive, got {(H, W)}")
+    return H, W
+
+
+def _points_2d(points, name: str) -> np.ndarray:
+    arr = np.asarray(points, dtype=np.float64)
+    if arr.ndim != 2 or arr.shape[1] != 2:
+        raise InputError(name, f"must have shape (n, 2), got {arr.shape}")
+    return arr
+
+
+def uv_to_pixel(uv, shape) -> np.ndarray:
+    """Texture coordinates -> pixel coordinates of an ``H x W`` UV image.
+
+    ``u`` runs left to right, ``v`` bottom to top, and pixel ``(row i, col j)`` has its centre at
+    ``u = (j + 0.5) / W``, ``v = 1 - (i + 0.5) / H`` (how OpenGL rasterises a UV image), so
+    ``x = u W - 0.5`` and ``y = (1 - v) H - 0.5``.
+
+    Parameters
+    ----------
+    uv : (k, 2) array_like
+    shape : (H, W) or (H, W, ...)
+
+    Returns
+    -------
+    (k, 2) float64
+        ``(x, y)`` per point.
+    """
+    H, W = _image_shape(shape)
+    uv = _points_2d(uv, "uv")
+    return np.stack([uv[:, 0] * W - 0.5, (1.0 - uv[:, 1]) * H - 0.5], axis=1)
+
+
+def pixel_to_uv(points, shape) -> np.ndarray:
+    """Inverse of :func:`uv_to_pixel`.
+
+    Parameters
+    ----------
+    points : (k, 2) array_like
+        ``(x, y)`` pixel coordinates.
+    shape : (H, W) or (H, W, ...)
+
+    Returns
+    -------
+    (k, 2) float64
+        ``(u, v)`` per point.
+    """
+    H, W = _image_shape(shape)
+    p = _points_2d(points, "points")
+    return np.stack([(p[:, 0] + 0.5) / W, 1.0 - (p[:, 1] + 0.5) / H], axis=1)
