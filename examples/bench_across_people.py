@@ -2,7 +2,7 @@
 
 Mirrors the conditions of issue 11: ICT-FaceKit light samples (USC ICT Vision and Graphics
 Lab, MIT licence, read from ``../shared/data/ict-facekit``) turned into scans by
-``tests/ict.py``: remeshed to 8k-60k vertices, a random rigid pose (up to 20° about a random
+``mmbuild/datasets/ict.py``: remeshed to 8k-60k vertices, a random rigid pose (up to 20° about a random
 axis, up to 50 mm translation), normal noise 0.1-0.3 mm, a painted texture of the person's
 own, 0-3 rings of head / neck beyond the narrow face crop, open eyes and mouth on ~30 % of
 the scans (``fill_holes=False``), and in the ``noisy`` set 2 mm RMS landmark noise snapped

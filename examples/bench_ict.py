@@ -2,7 +2,7 @@
 
 Samples N people from the ICT-FaceKit light model (USC ICT Vision and Graphics Lab, MIT
 licence, read from ``../shared/data/ict-facekit``), turns each into a scan with its own
-topology, texture atlas and pose (``tests/ict.py``), builds a model with TPS only and with
+topology, texture atlas and pose (``mmbuild/datasets/ict.py``), builds a model with TPS only and with
 TPS + groupwise flow, and prints a Markdown table: correspondence error (the spread of the
 neutral-mesh points each template vertex landed on, mm), how far the template landmarks
 land from the scans' landmarks, principal angles between the learned shape space and the

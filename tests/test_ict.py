@@ -1,6 +1,6 @@
 """Real ICT-FaceKit identities (USC ICT, MIT licence), remeshed into scans, through the build.
 
-The scans come from :mod:`ict` (tests/ict.py): every scan is a fresh Poisson-disk remesh of
+The scans come from :mod:`ict` (mmbuild/datasets/ict.py): every scan is a fresh Poisson-disk remesh of
 the ICT face with its own topology, so the ground truth (the neutral-mesh point of every scan
 vertex, carried through the build as the attributes ``gt_x, gt_y, gt_z``) measures the
 correspondence a build finds, in millimetres. Run with ``-s`` to see the numbers.

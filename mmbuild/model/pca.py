@@ -164,12 +164,10 @@ def pca(data: np.ndarray, *, mask: np.ndarray | None = None, n_components: int |
     ``n_components`` or ``variance_fraction``) but capped at ``impute_rank``, by default
     ``(N - 1) // 4``: each loading in a gap is effectively a regression on ``r`` scores
     over the samples that observe it, and least-squares prediction error grows like
-    ``1 + r / (N - r)``, so a rank near ``N`` over-fits the gaps. Measured on 40
-    ICT-FaceKit faces (100 identity dimensions), each with a contiguous hole of 10 % of
-    the vertices: imputed-vertex RMS error 5.46 mm with mean imputation, 2.66 mm with the
-    default cap (rank 9), 2.65 mm at rank 10, 4.5-5.3 mm at ranks 20-30. For data known
-    to be exactly low-rank, pass ``impute_rank`` equal to that rank (never above ``N - 2``:
-    a rank ``N - 1`` fit reproduces any completion and never moves the imputed values).
+    ``1 + r / (N - r)``, so a rank near ``N`` over-fits the gaps (measurements in
+    ``docs/architecture.md``). For data known to be exactly low-rank, pass ``impute_rank``
+    equal to that rank (never above ``N - 2``: a rank ``N - 1`` fit reproduces any
+    completion and never moves the imputed values).
 
     When ``D >= N`` the eigenproblem is solved on the ``N x N`` Gram matrix ``Xc Xc^T``
     (``eigh``), otherwise on the ``D x D`` scatter matrix; the retained subspace is then
