@@ -53,12 +53,12 @@ def _build_child(scans_dir, out, size, queue):
 
 def _alignment_rows(rows, base, size, repeats):
     """Per-scan TPS, flow, warp and resampling on two synthetic faces' UV images."""
-    from mmbuild.align.groupwise import flow_feature, landmark_pixels, tps_map, warp_with_map
     from mmbuild.align.flow import compose_maps, estimate_flow
-    from mmbuild.geometry.curvature import curvatures
+    from mmbuild.align.groupwise import flow_feature, landmark_pixels, tps_map, warp_with_map
     from mmbuild.build import BuildConfig, reference_layout
-    from mmbuild.uv.resample import grid_template, resample
     from mmbuild.datasets.synth.faces import make_face
+    from mmbuild.geometry.curvature import curvatures
+    from mmbuild.uv.resample import grid_template, resample
     from mmbuild.uv.scan import unwrap_scan
 
     cfg = BuildConfig.from_dict({"uv.size": size})
@@ -103,11 +103,11 @@ def _alignment_rows(rows, base, size, repeats):
 
 def _correspond_rows(rows, base, n_vertices, repeats):
     """Functional-map stages on two synthetic faces (and pyFM's, when it is installed)."""
-    from mmbuild.correspond.transfer import spectrum, transfer_landmarks
-    from mmbuild.correspond.fmaps.pairwise import descriptor_coefficients, pairwise_map
     from mmbuild.correspond.fmaps.groupwise import groupwise_maps
+    from mmbuild.correspond.fmaps.pairwise import descriptor_coefficients, pairwise_map
     from mmbuild.correspond.fmaps.pointmaps import p2p_from_fmap
     from mmbuild.correspond.fmaps.refine import zoomout
+    from mmbuild.correspond.transfer import spectrum, transfer_landmarks
     from mmbuild.datasets.synth.faces import make_database
 
     faces = make_database(2, seed=5, n_vertices=n_vertices, pose="random", atlas="shuffled")
@@ -182,12 +182,12 @@ def run_bench(*, quick: bool = False, sizes=None, vertices=None, repeats: int | 
     str
         The table (Markdown).
     """
+    from mmbuild.datasets.synth.faces import make_face
     from mmbuild.io import load_mesh, save_mesh_obj, write_image
     from mmbuild.mesh import vertex_normals
+    from mmbuild.uv.layout import auto_layout, unwrap
     from mmbuild.uv.placement import place
     from mmbuild.uv.rasterise import UVRasteriser, create_context, interpolate, sample_texture
-    from mmbuild.datasets.synth.faces import make_face
-    from mmbuild.uv.layout import auto_layout, unwrap
     from mmbuild.uv.scan import save_uv_images, unwrap_scan
 
     sizes = sizes or ([256] if quick else [1024, 2048])

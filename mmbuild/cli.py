@@ -17,8 +17,8 @@ import sys
 import time
 from pathlib import Path
 
-from mmbuild.io.files import write_failed
 from mmbuild.errors import InputError
+from mmbuild.io.files import write_failed
 
 log = logging.getLogger("mmbuild.cli")
 
@@ -66,11 +66,11 @@ def mesh_paths(paths) -> list:
 def unwrap_files(paths, out, *, projection="cylindrical", size=1024, orientation="auto",
                  texture=None, flip_v=None, allow_outside=False, quiet=False) -> tuple[list, list]:
     """Unwrap scan files into ``out``; returns (written json paths, failures)."""
-    from mmbuild.io.checks import check_scan
-    from mmbuild.io import load_mesh
     from mmbuild.errors import SCAN_FAULTS
-    from mmbuild.uv.rasterise import UVRasteriser
+    from mmbuild.io import load_mesh
+    from mmbuild.io.checks import check_scan
     from mmbuild.io.scans import find_texture
+    from mmbuild.uv.rasterise import UVRasteriser
     from mmbuild.uv.scan import save_uv_images, unwrap_scan
 
     out = output_folder(out)
@@ -123,9 +123,8 @@ def _cmd_synth(args) -> int:
 def _cmd_demo(args) -> int:
     """Synthetic textured, landmarked scans on disk -> the whole build -> model files."""
     from mmbuild.build import BuildConfig, build
-    from mmbuild.io.scans import discover_scans
-
     from mmbuild.datasets.folders import write_synthetic
+    from mmbuild.io.scans import discover_scans
 
     out = output_folder(args.output)
     t0 = time.perf_counter()
@@ -194,12 +193,12 @@ def _cmd_build(args) -> int:
 
 def _cmd_correspond(args) -> int:
     """Functional maps from the first landmarked scan to every scan without landmarks."""
-    from mmbuild.io.checks import check_scan
-    from mmbuild.correspond.transfer import spectrum, transfer_landmarks
-    from mmbuild.io import save_landmarks, save_npy
+    from mmbuild.correspond.transfer import transfer_to_each
     from mmbuild.errors import SCAN_FAULTS
-    from mmbuild.io.scans import discover_scans
-    from mmbuild.io.scans import has_landmarks, load_source
+    from mmbuild.io import save_landmarks, save_npy
+    from mmbuild.io.checks import check_scan
+    from mmbuild.io.scans import discover_scans, has_landmarks, load_source
+    from mmbuild.progress import progress
 
     scans = discover_scans(args.scans_dir)
     out = output_folder(args.output)
@@ -227,51 +226,31 @@ def _cmd_correspond(args) -> int:
         write_failed(out, failed)
         raise InputError(args.scans_dir, "no scan in it has usable landmarks (one landmarked reference is needed)")
     todo = [s for s in scans if s.path in marked and s is not ref_src and (args.all or not marked[s.path])]
-    cache = out / "eigenbasis"
-    meshes, specs, ok = [], [], []
-    ref_spec = spectrum(ref, cache_dir=cache)
-    for src in _progress(todo, "spectra", quiet=args.quiet):
-        try:
-            m = check_scan(load_source(src, landmarks=False), n_landmarks=None, units=None)[0]
-            specs.append(spectrum(m, cache_dir=cache))
-            meshes.append(m)
-            ok.append(src)
-        except SCAN_FAULTS as exc:
-            skip(src, exc)
     mode = "groupwise" if args.groupwise else "pairwise"
-    res = []
-    if mode == "groupwise" and meshes:
-        res = transfer_landmarks(ref, meshes, k=args.k, mode=mode, orthonormal=args.orthonormal,
-                                 refine=args.refine, spectra=[ref_spec] + specs)
-    elif meshes:
-        done = []
-        for src, m, sp in _progress(list(zip(ok, meshes, specs)), "maps", quiet=args.quiet):
-            try:
-                res += transfer_landmarks(ref, [m], k=args.k, refine=args.refine, spectra=[ref_spec, sp])
-                done.append(src)
-            except SCAN_FAULTS as exc:
-                skip(src, exc)
-        ok = done
-    for src, r in zip(ok, res):
+    done = transfer_to_each(ref, todo, lambda src: check_scan(load_source(src, landmarks=False), n_landmarks=None,
+                                                              units=None)[0],
+                            k=args.k, mode=mode, orthonormal=args.orthonormal, refine=args.refine,
+                            cache_dir=out / "eigenbasis", progress=progress(not args.quiet), on_fault=skip)
+    for src, r in done:
         save_landmarks(out / f"{src.name}.ljson", r.landmarks)
         save_npy(out / f"{src.name}.fmap.npy", r.C_rs)
         save_npy(out / f"{src.name}.p2p.npy", r.p2p_rs)
     write_failed(out, failed)
-    print(f"{mode} functional maps from {ref_src.path.name} to {len(ok)} scan(s): landmarks (.ljson), "
+    print(f"{mode} functional maps from {ref_src.path.name} to {len(done)} scan(s): landmarks (.ljson), "
           f"maps C_rs (.fmap.npy) and point maps p2p_rs (.p2p.npy) in {out}" +
           (f"; {len(failed)} failed (see {out / 'failed.json'})" if failed else ""))
-    return 0 if ok or not todo else 1
+    return 0 if done or not todo else 1
 
 
 def _cmd_fit(args) -> int:
     """Fit a built model to new landmarked scans."""
     import numpy as np
 
+    from mmbuild.errors import SCAN_FAULTS
+    from mmbuild.io import load_mesh, save_json, save_mesh_ply
     from mmbuild.io.checks import check_scan
     from mmbuild.model.export import load_statismo
     from mmbuild.model.fit import fit_scan, load_reference
-    from mmbuild.io import load_mesh, save_json, save_mesh_ply
-    from mmbuild.errors import SCAN_FAULTS
     from mmbuild.uv.rasterise import UVRasteriser
 
     model_dir = Path(args.model_dir)
@@ -305,8 +284,8 @@ def _cmd_fit(args) -> int:
 
 def _cmd_evaluate(args) -> int:
     """Compactness, generalisation and specificity of a built model -> metrics.json."""
-    from mmbuild.model.evaluate import evaluate_build
     from mmbuild.io import save_json
+    from mmbuild.model.evaluate import evaluate_build
 
     m = evaluate_build(args.model_dir, max_components=args.max_components, n_samples=args.samples)
     out = output_folder(args.output or args.model_dir)
@@ -381,7 +360,7 @@ def _cmd_export(args) -> int:
     """A built model in another format."""
     import numpy as np
 
-    from mmbuild.model.export import load_statismo, save_component_meshes, save_eos, save_npz, save_statismo
+    from mmbuild.model.export import load_statismo, save_component_meshes, save_eos, save_model_npz, save_statismo
 
     model_dir = Path(args.model_dir)
     model = load_statismo(model_dir / "model.h5")
@@ -400,7 +379,7 @@ def _cmd_export(args) -> int:
     elif args.format == "statismo":
         print(f"statismo model -> {save_statismo(out / 'model.h5', model)}")
     elif args.format == "npz":
-        print(f"npz model -> {save_npz(out / 'model.npz', model)}")
+        print(f"npz model -> {save_model_npz(out / 'model.npz', model)}")
     else:
         save_component_meshes(out, model)
         print(f"mean and ±3σ meshes -> {out}")

@@ -11,9 +11,10 @@ their origin at the bottom-left of the texture image with ``v`` pointing up
 from __future__ import annotations
 
 import dataclasses
+from dataclasses import dataclass, field
+
 import numpy as np
 
-from dataclasses import dataclass, field
 from mmbuild.errors import InputError
 
 __all__ = ['TexturedMesh', 'check_mesh', 'vertex_normals', 'face_normals']

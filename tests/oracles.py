@@ -2,8 +2,8 @@
 
 import numpy as np
 
-from mmbuild.uv.rasterise import Rasterisation, _check_soup, _depth01, _visible
 from mmbuild.uv.layout import UVTriangles
+from mmbuild.uv.rasterise import Rasterisation, _check_soup, _depth01, _visible
 
 
 def rasterise_reference(soup: UVTriangles, size) -> Rasterisation:

@@ -7,9 +7,9 @@ import re
 import numpy as np
 import pytest
 
-from mmbuild.errors import InputError
 from mmbuild.build import BuildConfig, reference_layout
 from mmbuild.build.template import face_region
+from mmbuild.errors import InputError
 
 
 def _reference_landmarks(size=256):

@@ -140,9 +140,9 @@ def test_landmark_noise_is_estimated_from_the_layouts_roughness():
 
 def _one_person(n=5, size=256, seed=0):
     """UV images of scans of one synthetic person (same skin), and their true landmark pixels."""
-    from mmbuild.datasets import synth
     from mmbuild.align.groupwise import flow_feature, landmark_pixels
     from mmbuild.build import reference_layout
+    from mmbuild.datasets import synth
     from mmbuild.uv.scan import unwrap_scan
 
     layout = reference_layout("cylindrical")

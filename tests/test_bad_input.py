@@ -17,8 +17,8 @@ import numpy as np
 import pytest
 
 from mmbuild.cli import main
-from mmbuild.io import save_landmarks, save_mesh_obj
 from mmbuild.datasets.synth.faces import make_face
+from mmbuild.io import save_landmarks, save_mesh_obj
 
 N_VERTICES = 2500
 

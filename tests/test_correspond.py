@@ -3,10 +3,10 @@
 import numpy as np
 import pytest
 
-from mmbuild.datasets import synth
-from mmbuild.correspond.transfer import spectrum, transfer_landmarks
-from mmbuild.datasets.metrics import synth_correspondence_error
 from mmbuild.build import BuildConfig, build
+from mmbuild.correspond.transfer import spectrum, transfer_landmarks
+from mmbuild.datasets import synth
+from mmbuild.datasets.metrics import synth_correspondence_error
 
 
 @pytest.fixture(scope="module")

@@ -3,8 +3,8 @@
 import numpy as np
 import pytest
 
-from mmbuild.model.evaluate import compactness, generalisation, metric_curves, specificity
 from mmbuild.errors import InputError
+from mmbuild.model.evaluate import compactness, generalisation, metric_curves, specificity
 
 
 def _known(n=30, n_vertices=50, sd=(5.0, 3.0, 2.0, 1.0), seed=0):

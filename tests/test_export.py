@@ -8,12 +8,12 @@ import os
 
 import h5py
 import numpy as np
-from meshes import grid_faces
 import pytest
 import trimesh
 
-from mmbuild.model.export import load_npz, load_statismo, save_component_meshes, save_npz, save_statismo
+from meshes import grid_faces
 from mmbuild.errors import InputError
+from mmbuild.model.export import load_model_npz, load_statismo, save_component_meshes, save_model_npz, save_statismo
 from mmbuild.model.model import Model, build_model
 
 
@@ -179,7 +179,7 @@ def test_load_statismo_errors_name_the_file(tmp_path, model):
 
 
 def test_npz_round_trip(tmp_path, model):
-    back = load_npz(save_npz(tmp_path / "model.npz", model))
+    back = load_model_npz(save_model_npz(tmp_path / "model.npz", model))
     for name in ("mean_shape", "shape_components", "shape_variances", "mean_color",
                  "color_components", "color_variances", "faces", "landmark_indices"):
         assert np.array_equal(getattr(back, name), getattr(model, name)), name
@@ -188,11 +188,11 @@ def test_npz_round_trip(tmp_path, model):
     assert back.alignment == model.alignment
     shape_only = Model(mean_shape=model.mean_shape, shape_components=model.shape_components[:2],
                        shape_variances=model.shape_variances[:2], faces=model.faces)
-    back = load_npz(save_npz(tmp_path / "shape_only.npz", shape_only))
+    back = load_model_npz(save_model_npz(tmp_path / "shape_only.npz", shape_only))
     assert not back.has_color and back.landmark_indices is None and back.n_shape_components == 2
     np.savez(tmp_path / "other.npz", x=np.zeros(3))
     with pytest.raises(InputError, match=r"other\.npz.*not an mmbuild model"):
-        load_npz(tmp_path / "other.npz")
+        load_model_npz(tmp_path / "other.npz")
 
 
 def test_component_meshes_parse_with_trimesh(tmp_path, model):
@@ -221,7 +221,7 @@ def test_component_meshes_parse_with_trimesh(tmp_path, model):
 
 def test_failed_writes_leave_no_partial_file(tmp_path, model):
     missing = tmp_path / "no" / "such" / "folder"
-    for save, name in ((save_statismo, "m.h5"), (save_npz, "m.npz")):
+    for save, name in ((save_statismo, "m.h5"), (save_model_npz, "m.npz")):
         with pytest.raises(InputError, match="does not exist"):
             save(missing / name, model)
     assert not (tmp_path / "no").exists()
@@ -230,7 +230,7 @@ def test_failed_writes_leave_no_partial_file(tmp_path, model):
     # and the temporary file is removed.
     out = tmp_path / "out"
     out.mkdir()
-    for save, name in ((save_statismo, "m.h5"), (save_npz, "m.npz")):
+    for save, name in ((save_statismo, "m.h5"), (save_model_npz, "m.npz")):
         (out / name).mkdir()
         with pytest.raises(InputError, match=name.replace(".", r"\.")):
             save(out / name, model)

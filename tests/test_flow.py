@@ -5,15 +5,10 @@ import numpy as np
 import pytest
 from scipy.ndimage import map_coordinates
 
-from mmbuild.align.flow import (_thin_plate_fit,
-    compose_maps,
-    estimate_flow,
-    flow_to_map,
-    map_to_flow,
-    warp_by_flow)
-from mmbuild.errors import InputError
+from mmbuild.align.flow import _thin_plate_fit, compose_maps, estimate_flow, flow_to_map, map_to_flow, warp_by_flow
 from mmbuild.align.tps import dense_map, fit_tps
 from mmbuild.align.warps import identity_map, warp_image, warp_mask
+from mmbuild.errors import InputError
 
 N = 512  # image size
 M = 24  # extra texture around the source crop, so every target pixel has real content

@@ -13,8 +13,8 @@ from sklearn.neighbors import KDTree
 
 from mmbuild.correspond import fmaps as fm
 from mmbuild.correspond.descriptors import hks, wks
-from mmbuild.geometry.laplacian import eigenbasis
 from mmbuild.errors import InputError
+from mmbuild.geometry.laplacian import eigenbasis
 
 AX, AY = 70.0, 85.0          # half axes of the face ellipse (mm)
 K_BASIS = 60

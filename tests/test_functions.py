@@ -7,24 +7,14 @@ import trimesh
 from scipy.spatial import Delaunay, cKDTree
 
 from meshes import cylinder
-from mmbuild.geometry.geodesics import (HeatGeodesics,
-    boundary_distance,
-    heat_geodesic,
-    landmark_distances,
-    mask_distance)
-from mmbuild.geometry.topology import boundary_loops, nearest_vertices
-from mmbuild.correspond.descriptors import (candidate_functions,
-    eye_white_mask,
-    hks,
-    non_skin_mask,
-    normalise_columns,
-    texture_edges_distance,
-    texture_ica,
-    vertex_texture,
-    wks)
-from mmbuild.geometry.curvature import curvatures, log_abs
-from mmbuild.geometry.laplacian import eigenbasis
+from mmbuild.correspond.descriptors import (candidate_functions, eye_white_mask, hks, non_skin_mask, normalise_columns,
+                                            texture_edges_distance, texture_ica, vertex_texture, wks)
 from mmbuild.errors import InputError
+from mmbuild.geometry.curvature import curvatures, log_abs
+from mmbuild.geometry.geodesics import (HeatGeodesics, boundary_distance, heat_geodesic, landmark_distances,
+                                        mask_distance)
+from mmbuild.geometry.laplacian import eigenbasis
+from mmbuild.geometry.topology import boundary_loops, nearest_vertices
 from mmbuild.mesh import TexturedMesh
 
 
@@ -374,6 +364,7 @@ def test_candidate_functions_assembly():
 
 def test_real_face_ict_facekit():
     from conftest import require_data
+
     from mmbuild.geometry.laplacian import submesh
 
     z = np.load(require_data("ict-facekit", "ict_facekit_light.npz"), allow_pickle=False)

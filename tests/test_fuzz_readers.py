@@ -14,8 +14,8 @@ import numpy as np
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from mmbuild.io import load_landmarks, load_mesh
 from mmbuild.errors import InputError
+from mmbuild.io import load_landmarks, load_mesh
 from mmbuild.mesh import TexturedMesh
 
 FUZZ = settings(max_examples=120, deadline=None, derandomize=True,

@@ -9,9 +9,9 @@ correspondence a build finds, in millimetres. Run with ``-s`` to see the numbers
 import numpy as np
 import pytest
 
+from mmbuild.build import BuildConfig, build
 from mmbuild.datasets import ict
 from mmbuild.datasets.metrics import principal_angles
-from mmbuild.build import BuildConfig, build
 
 N_SCANS = 10
 IDENTITY_SCALE = 1.5   # identity weights ~ N(0, 1.5^2): ~5 mm RMS between people (1.0: 3.3 mm)
@@ -29,8 +29,9 @@ def data():
 # ---------------------------------------------------------------------------------------
 
 def test_every_seed_gives_a_fresh_valid_mesh(data):
-    from mmbuild.mesh import check_mesh, face_normals
     from scipy.spatial import cKDTree
+
+    from mmbuild.mesh import check_mesh, face_normals
 
     a, ta = ict.make_ict_scan(data, seed=1, n_vertices=8000, texture_size=64, pose=None, rings=0)
     b, tb = ict.make_ict_scan(data, seed=2, n_vertices=8000, texture_size=64, pose=None, rings=0)
@@ -85,8 +86,9 @@ def test_ground_truth_maps_each_vertex_to_its_point_on_the_neutral_mesh(data):
 
 
 def test_texture_colour_is_a_function_of_the_anatomical_point(data):
-    from mmbuild.correspond.descriptors import vertex_texture
     from scipy.spatial import cKDTree
+
+    from mmbuild.correspond.descriptors import vertex_texture
 
     a, ta = ict.make_ict_scan(data, identity=ict.random_identity(7, scale=IDENTITY_SCALE), seed=7,
                               n_vertices=10000, texture_size=512)

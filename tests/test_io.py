@@ -11,19 +11,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from mmbuild.io import (
-    find_landmarks,
-    load_image,
-    load_landmark_indices,
-    load_landmarks,
-    load_mesh,
-    save_landmarks,
-    save_mesh_obj,
-    save_mesh_ply,
-    write_image,
-)
-from mmbuild.io.files import _atomic_write
 from mmbuild.errors import InputError
+from mmbuild.io import (find_landmarks, load_image, load_landmark_indices, load_landmarks, load_mesh, save_landmarks,
+                        save_mesh_obj, save_mesh_ply, write_image)
+from mmbuild.io.files import _atomic_write
 from mmbuild.mesh import TexturedMesh
 
 DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"

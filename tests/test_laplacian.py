@@ -7,17 +7,10 @@ import trimesh
 from scipy.spatial import Delaunay
 from scipy.special import jnp_zeros
 
-from mmbuild.geometry.laplacian import (Eigenbasis,
-    SPDSolver,
-    cached_eigenbasis,
-    connected_components,
-    cotangent_laplacian,
-    cotangents,
-    eigenbasis,
-    largest_component,
-    mixed_voronoi_areas,
-    submesh)
 from mmbuild.errors import InputError
+from mmbuild.geometry.laplacian import (Eigenbasis, SPDSolver, cached_eigenbasis, connected_components,
+                                        cotangent_laplacian, cotangents, eigenbasis, largest_component,
+                                        mixed_voronoi_areas, submesh)
 
 
 def icosphere(subdivisions=5, radius=1.0):

@@ -11,11 +11,11 @@ between its two ends evaluated on one common face (the neutral mean face).
 import numpy as np
 import pytest
 
-from mmbuild.correspond import matches as mt
-from mmbuild.datasets import synth
-from mmbuild.correspond.transfer import spectrum, transfer_landmarks
-from mmbuild.errors import InputError
 from mmbuild.build import reference_layout
+from mmbuild.correspond import matches as mt
+from mmbuild.correspond.transfer import spectrum, transfer_landmarks
+from mmbuild.datasets import synth
+from mmbuild.errors import InputError
 from mmbuild.uv.scan import unwrap_scan
 
 EXPRESSIONS = [None, [0.0, 0.8], [0.0, 0.0, 0.8]]      # neutral, smile, brow raise

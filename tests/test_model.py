@@ -5,16 +5,17 @@ are generated from a known low-rank model.
 """
 
 import numpy as np
-from meshes import grid_faces
 import pytest
 from scipy.linalg import subspace_angles
 from scipy.spatial.transform import Rotation
 
+from meshes import grid_faces
 from mmbuild.errors import InputError
+from mmbuild.geometry.procrustes import Similarity, procrustes
 from mmbuild.mesh import TexturedMesh, check_mesh
 from mmbuild.model.model import Model, build_model
-from mmbuild.model.procrustes import Similarity, generalised_procrustes, procrustes
 from mmbuild.model.pca import pca
+from mmbuild.model.procrustes import generalised_procrustes
 
 
 def _rotation(seed):

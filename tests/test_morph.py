@@ -4,11 +4,11 @@ import numpy as np
 import pytest
 
 from mmbuild.cli import main
-from mmbuild.io import load_image, load_mesh, save_mesh_ply
+from mmbuild.datasets.synth.faces import make_face
 from mmbuild.errors import InputError
+from mmbuild.io import load_image, load_mesh, save_mesh_ply
 from mmbuild.model.morph import morph, transfer_colors
 from mmbuild.uv.render import render_mesh, view_rotation
-from mmbuild.datasets.synth.faces import make_face
 
 
 @pytest.fixture(scope="module")

@@ -6,9 +6,9 @@ import h5py
 import numpy as np
 import pytest
 
+from mmbuild.build import BuildConfig, build
 from mmbuild.datasets import synth
 from mmbuild.datasets.metrics import similarity_directions, synth_correspondence_error
-from mmbuild.build import BuildConfig, build
 from mmbuild.io.scans import discover_scans
 
 
@@ -165,8 +165,8 @@ def test_rerun_resumes_and_bad_scans_are_skipped(tmp_path, gl_rasteriser):
 
 
 def test_fit_model_to_a_new_scan(builds, gl_rasteriser):
-    from mmbuild.model.fit import fit_scan, load_reference
     from mmbuild.mesh import closest_points
+    from mmbuild.model.fit import fit_scan, load_reference
 
     res, folder = builds[True]
     ref = load_reference(folder)
@@ -229,8 +229,8 @@ def test_kill_9_at_each_stage_then_resume_gives_the_uninterrupted_model(tmp_path
     import subprocess
     import sys
 
-    from mmbuild.io import save_mesh_obj
     from mmbuild.datasets.synth.faces import make_face
+    from mmbuild.io import save_mesh_obj
 
     scans = tmp_path / "scans"
     scans.mkdir()

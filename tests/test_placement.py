@@ -1,8 +1,9 @@
 import numpy as np
 import pytest
 
-from mmbuild.uv.placement import fit_circle, fit_sphere, place, similarity_procrustes, heuristic_rotation
+from mmbuild.geometry.procrustes import procrustes
 from mmbuild.mesh import TexturedMesh
+from mmbuild.uv.placement import fit_circle, fit_sphere, heuristic_rotation, place
 
 
 def random_rotation(rng):
@@ -70,13 +71,13 @@ def test_coope_rejects_degenerate():
         fit_sphere(np.eye(3))
 
 
-def test_similarity_procrustes_exact():
+def test_landmark_procrustes_exact():
     rng = np.random.default_rng(3)
     a = rng.standard_normal((68, 3)) * 50
     R = random_rotation(rng)
     s, t = 1.7, rng.standard_normal(3) * 100
     b = s * a @ R.T + t
-    R2, s2, t2 = similarity_procrustes(a, b)
+    R2, s2, t2 = procrustes(a, b)
     assert np.allclose(R2, R, atol=1e-10) and abs(s2 - s) < 1e-10 and np.allclose(t2, t, atol=1e-8)
     assert np.linalg.det(R2) > 0
 
@@ -132,8 +133,8 @@ def test_pca_heuristic_orientation():
 
 
 def test_closest_points_on_a_mesh_match_brute_force():
-    from mmbuild.mesh import closest_points
     from meshes import cylinder
+    from mmbuild.mesh import closest_points
 
     v, f, _, _ = cylinder(radius=30, n_theta=24, n_y=8, theta_range=(-1, 1))
     rng = np.random.default_rng(0)

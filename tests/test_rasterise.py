@@ -3,9 +3,9 @@ import numpy as np
 import pytest
 
 from meshes import cylinder, uv_sphere
+from mmbuild.uv.layout import UVLayout, project, unwrap
 from mmbuild.uv.rasterise import create_context, interpolate, load_shader, sample_texture
 from oracles import rasterise_reference
-from mmbuild.uv.layout import UVLayout, project, unwrap
 
 SHADERS = [("uv_raster.vert", "uv_raster.frag")]
 

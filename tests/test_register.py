@@ -3,12 +3,13 @@
 import numpy as np
 import pytest
 
+from mmbuild.correspond.register import decimate, register_to_scan
 from mmbuild.datasets import synth
 from mmbuild.datasets.synth.faces import _rotation
-from mmbuild.geometry.laplacian import eigenbasis
 from mmbuild.errors import InputError
+from mmbuild.geometry.laplacian import eigenbasis
+from mmbuild.geometry.procrustes import procrustes
 from mmbuild.mesh import closest_points
-from mmbuild.correspond.register import decimate, register_to_scan, similarity_fit
 
 
 @pytest.fixture(scope="module")
@@ -37,14 +38,14 @@ def test_decimate_keeps_the_surface_and_labels_every_vertex(two_faces):
         decimate(scan, 10)
 
 
-def test_similarity_fit_recovers_a_transform():
+def test_the_registration_similarity_fit_recovers_a_transform():
     rng = np.random.default_rng(0)
     X = rng.standard_normal((50, 3))
     R = _rotation(*np.deg2rad([20.0, -10.0, 5.0]))
     Y = 1.3 * X @ R.T + [1.0, 2.0, 3.0]
-    R2, s, t = similarity_fit(X, Y)
+    R2, s, t = procrustes(X, Y)
     assert np.allclose(R2, R) and np.isclose(s, 1.3) and np.allclose(t, [1, 2, 3])
-    _, s1, _ = similarity_fit(X, Y, scale=False)
+    _, s1, _ = procrustes(X, Y, scale=False)
     assert s1 == 1.0
 
 

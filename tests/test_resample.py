@@ -1,8 +1,8 @@
 import numpy as np
 import pytest
 
-from mmbuild.uv.resample import bilinear, grid_template, resample
 from mmbuild.align.warps import identity_map
+from mmbuild.uv.resample import bilinear, grid_template, resample
 
 
 def linear_image(h, w, c=3):

@@ -4,12 +4,12 @@ import os
 
 import numpy as np
 import pytest
-
 from conftest import require_data
-from mmbuild.io import load_image, save_landmarks, save_mesh_obj, write_image
-from mmbuild.errors import InputError
-from mmbuild.io.scans import ScanSource, discover_scans, find_texture, load_source, read_manifest
+
 from mmbuild.datasets.synth.faces import make_face
+from mmbuild.errors import InputError
+from mmbuild.io import load_image, save_landmarks, save_mesh_obj, write_image
+from mmbuild.io.scans import ScanSource, discover_scans, find_texture, load_source, read_manifest
 
 
 @pytest.fixture(scope="module")

@@ -10,8 +10,7 @@ import numpy as np
 import pytest
 
 from mmbuild.datasets import synth
-from mmbuild.landmarks import (INNER_LIP, JAW, LEFT_EYE, MIRROR_68, NOSE_TIP, OUTER_LIP, RIGHT_EYE,
-                               canonical_68)
+from mmbuild.landmarks import INNER_LIP, JAW, LEFT_EYE, MIRROR_68, NOSE_TIP, OUTER_LIP, RIGHT_EYE, canonical_68
 from mmbuild.mesh import check_mesh, face_normals, vertex_normals
 
 SMALL = dict(n_vertices=6000, texture_size=128)

@@ -3,14 +3,10 @@
 import numpy as np
 import pytest
 
-from mmbuild.errors import InputError
 from mmbuild.align.tps import TPS, dense_map, fit_tps, warp_to_reference
+from mmbuild.align.warps import coarse_axis, identity_map, upsample_coarse, warp_image, warp_mask
+from mmbuild.errors import InputError
 from mmbuild.uv.layout import pixel_to_uv, uv_to_pixel
-from mmbuild.align.warps import (coarse_axis,
-    identity_map,
-    upsample_coarse,
-    warp_image,
-    warp_mask)
 
 A = np.array([[0.93, 0.08], [-0.05, 1.06]])
 B = np.array([11.5, -7.25])

@@ -2,11 +2,11 @@
 
 import numpy as np
 import pytest
+from conftest import require_data
 from scipy import ndimage
 
-from conftest import require_data
-from mmbuild.uv.resample import bilinear
 from mmbuild.uv.layout import project
+from mmbuild.uv.resample import bilinear
 
 
 def _components(mask):
@@ -50,8 +50,8 @@ def test_james_cylindrical_texture_is_contiguous_and_correct(james, gl_rasterise
     ij = np.rint(lm_px).astype(int)
     assert (lab[ij[:, 1], ij[:, 0]] == big).all()
     # no holes inside the face: the landmark hull is fully covered
-    from skimage.draw import polygon
     from scipy.spatial import ConvexHull
+    from skimage.draw import polygon
 
     hull = ConvexHull(lm_px)
     rr, cc = polygon(lm_px[hull.vertices, 1], lm_px[hull.vertices, 0], (size, size))

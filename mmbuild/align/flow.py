@@ -88,8 +88,8 @@ import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
-from mmbuild.errors import InputError
 from mmbuild.align.warps import coarse_axis, identity_map, upsample_coarse, warp_image, warp_mask
+from mmbuild.errors import InputError
 
 __all__ = [
     "estimate_flow",

@@ -59,13 +59,15 @@ the local contrast), so images are remapped in groups of 1, 3 or 4 channels.
 from __future__ import annotations
 
 import logging
-import numpy as np
-
 from dataclasses import dataclass
 from typing import Sequence
+
+import numpy as np
 from scipy.spatial import cKDTree
+
+from mmbuild.align.warps import (_as_points, _check_mask, _check_shape, coarse_axis, identity_map, upsample_coarse,
+                                 warp_image, warp_mask)
 from mmbuild.errors import InputError
-from mmbuild.align.warps import _as_points, _check_mask, _check_shape, coarse_axis, identity_map, upsample_coarse, warp_image, warp_mask
 
 __all__ = ['TPS', 'fit_tps', 'tps_smoother', 'gcv_regularisation', 'dense_map', 'warp_to_reference', 'ReferenceWarp']
 

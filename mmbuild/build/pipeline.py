@@ -17,10 +17,10 @@ from pathlib import Path
 
 import numpy as np
 
-from mmbuild.build.stages import (FaultLog, StageContext, align_stage, correspond_stage, export_stage, model_stage,
-                                   resample_stage, resolve_scans, template_stage, unwrap_stage)
 from mmbuild.build.cache import BuildLayout, remove_stale_temporaries
 from mmbuild.build.config import BuildConfig
+from mmbuild.build.stages import (FaultLog, StageContext, align_stage, correspond_stage, export_stage, model_stage,
+                                  resample_stage, resolve_scans, template_stage, unwrap_stage)
 from mmbuild.io import save_text
 from mmbuild.mesh import TexturedMesh
 from mmbuild.progress import progress as progress_bars

@@ -26,15 +26,16 @@ Conventions
 from __future__ import annotations
 
 import logging
+from dataclasses import dataclass
+
 import numpy as np
 
-from dataclasses import dataclass
-from mmbuild.geometry.laplacian import Eigenbasis, as_vertices_faces
 from mmbuild.errors import InputError
-from mmbuild.mesh import TexturedMesh
-from mmbuild.geometry.topology import nearest_vertices
-from mmbuild.geometry.geodesics import HeatGeodesics, boundary_distance, landmark_distances
 from mmbuild.geometry.curvature import curvatures, log_abs
+from mmbuild.geometry.geodesics import HeatGeodesics, boundary_distance, landmark_distances
+from mmbuild.geometry.laplacian import Eigenbasis, as_vertices_faces
+from mmbuild.geometry.topology import nearest_vertices
+from mmbuild.mesh import TexturedMesh
 
 __all__ = ['hks_times', 'hks', 'wks', 'vertex_texture', 'corner_pixel_coords', 'TextureICA', 'texture_ica', 'non_skin_mask', 'eye_white_mask', 'texture_edge_vertices', 'texture_edges_distance', 'normalise_columns', 'candidate_functions']
 

@@ -25,9 +25,10 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from mmbuild.errors import InputError
+from mmbuild.geometry.procrustes import procrustes
 from mmbuild.mesh import TexturedMesh, closest_points, vertex_normals
 
-__all__ = ["Decimation", "decimate", "Registration", "register_to_scan", "similarity_fit"]
+__all__ = ["Decimation", "decimate", "Registration", "register_to_scan"]
 
 log = logging.getLogger(__name__)
 
@@ -101,34 +102,6 @@ def decimate(mesh: TexturedMesh, n_target: int) -> Decimation:
              / cnt[:, None])[keep].astype(np.float32)
     copy = TexturedMesh(vertices=P[keep], faces=F, vertex_colors=C, name=mesh.name, source=mesh.source)
     return Decimation(mesh=copy, labels=new[lab])
-
-
-def similarity_fit(src: np.ndarray, dst: np.ndarray, w: np.ndarray | None = None, *, scale: bool = True):
-    """Weighted least-squares similarity ``dst ≈ s R src + t``.
-
-    Parameters
-    ----------
-    src, dst : (k, 3) float64
-    w : (k,) float64, optional
-    scale : bool
-        Fit the scale (else ``s = 1``: rigid).
-
-    Returns
-    -------
-    R : (3, 3) float64
-    s : float
-    t : (3,) float64
-    """
-    w = np.ones(len(src)) if w is None else np.asarray(w, dtype=np.float64)
-    w = w / w.sum()
-    ma, mb = w @ src, w @ dst
-    a, b = src - ma, dst - mb
-    U, S, Vt = np.linalg.svd((b * w[:, None]).T @ a)
-    d = np.sign(np.linalg.det(U @ Vt)) or 1.0
-    D = np.array([1.0, 1.0, d])
-    R = (U * D) @ Vt
-    s = float((S * D).sum() / (w @ (a ** 2).sum(axis=1))) if scale else 1.0
-    return R, s, mb - s * R @ ma
 
 
 @dataclass(frozen=True, eq=False)
@@ -267,7 +240,7 @@ def register_to_scan(ref_vertices: np.ndarray, ref_faces: np.ndarray, ref_evecs:
     idx = np.flatnonzero(ok)
     w = np.ones(len(idx))
     for _ in range(4):
-        R, s, t = similarity_fit(X[idx], init[idx], w, scale=scale)
+        R, s, t = procrustes(X[idx], init[idx], weights=w, scale=scale)
         r = np.linalg.norm(s * X[idx] @ R.T + t - init[idx], axis=1)
         w = (r < max(2.5 * np.median(r), 1e-9)).astype(np.float64)
     starts = [(R, s, t)]
@@ -276,7 +249,7 @@ def register_to_scan(ref_vertices: np.ndarray, ref_faces: np.ndarray, ref_evecs:
     lm_map = np.einsum("lc,lcd->ld", np.asarray(lm_bary, dtype=np.float64), np.where(ok[:, None], init, np.nan)[corners])
     good = np.isfinite(lm_map).all(axis=1)
     if good.sum() >= 4:
-        starts.append(similarity_fit(lm_ref[good], lm_map[good], scale=scale))
+        starts.append(tuple(procrustes(lm_ref[good], lm_map[good], scale=scale)))
     def pairs(Y, nY):
         # forward: reference samples -> scan; reverse: scan samples -> reference
         d, j = tree.query(np.hstack([Y[S], cX[S]]))

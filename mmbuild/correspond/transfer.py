@@ -25,16 +25,16 @@ from functools import lru_cache
 import numpy as np
 from scipy.spatial import cKDTree
 
-from mmbuild.correspond.fmaps.pairwise import descriptor_coefficients, pairwise_map
+from mmbuild.correspond.descriptors import candidate_functions
 from mmbuild.correspond.fmaps.groupwise import groupwise_maps
+from mmbuild.correspond.fmaps.pairwise import descriptor_coefficients, pairwise_map
 from mmbuild.correspond.fmaps.pointmaps import p2p_from_fmap
 from mmbuild.correspond.fmaps.refine import zoomout
-from mmbuild.correspond.descriptors import candidate_functions
-from mmbuild.geometry.laplacian import Eigenbasis, cached_eigenbasis
 from mmbuild.errors import InputError
+from mmbuild.geometry.laplacian import Eigenbasis, cached_eigenbasis
 from mmbuild.mesh import TexturedMesh, closest_points
 
-__all__ = ["Spectrum", "spectrum", "lifted_evecs", "LandmarkTransfer", "transfer_landmarks", "shipped_reference",
+__all__ = ["Spectrum", "spectrum", "lifted_evecs", "LandmarkTransfer", "transfer_landmarks", "transfer_to_each", "shipped_reference",
            "SHIPPED_REFERENCE_NAME"]
 
 log = logging.getLogger(__name__)
@@ -374,3 +374,67 @@ def transfer_landmarks(reference: TexturedMesh, scans: list, *, k: int = 30, k_b
         ids = cKDTree(scan.vertices).query(on_surface)[1].astype(np.int64)
         out.append(LandmarkTransfer(landmarks=on_surface, vertex_ids=ids, C_rs=C, p2p_rs=p2p_full))
     return out
+
+
+def transfer_to_each(reference: TexturedMesh, items: list, load, *, k: int = 30, mode: str = "pairwise",
+                     orthonormal: bool = False, refine: bool = True, extrinsic: bool = False, cache_dir=None,
+                     progress=None, on_fault=None) -> list:
+    """:func:`transfer_landmarks` from ``reference`` to a collection of scans, one bad scan
+    recorded and skipped.
+
+    Parameters
+    ----------
+    reference : TexturedMesh
+        With ``landmarks``.
+    items : list
+        One entry per scan (any object: a path, a scan record); ``load(item)`` returns its
+        checked :class:`TexturedMesh`.
+    load : callable
+    k, mode, orthonormal, refine, extrinsic
+        As :func:`transfer_landmarks` (``mode="groupwise"`` maps the whole collection at once).
+    cache_dir : path-like, optional
+        Eigenbasis cache of :func:`spectrum`.
+    progress : callable, optional
+        ``progress(iterable, desc=...)`` (a progress bar), or ``None``.
+    on_fault : callable, optional
+        ``on_fault(item, exc)`` for a scan that cannot be loaded or mapped (one of
+        :data:`mmbuild.errors.SCAN_FAULTS`); without it the error is raised.
+
+    Returns
+    -------
+    list of (item, LandmarkTransfer)
+        For the scans that succeeded, in order.
+    """
+    from mmbuild.errors import SCAN_FAULTS
+
+    bar = progress or (lambda it, **kw: it)
+
+    def fault(item, exc):
+        if on_fault is None:
+            raise exc
+        on_fault(item, exc)
+
+    ref_spec = spectrum(reference, cache_dir=cache_dir)
+    meshes, specs, ok = [], [], []
+    for item in bar(items, desc="correspond: spectra"):
+        try:
+            m = load(item)
+            specs.append(spectrum(m, cache_dir=cache_dir))
+            meshes.append(m)
+            ok.append(item)
+        except SCAN_FAULTS as exc:
+            fault(item, exc)
+    if not ok:
+        return []
+    if mode == "groupwise":
+        transfers = transfer_landmarks(reference, meshes, k=k, mode="groupwise", orthonormal=orthonormal,
+                                       refine=refine, extrinsic=extrinsic, spectra=[ref_spec] + specs)
+        return list(zip(ok, transfers))
+    done = []
+    for item, m, sp in bar(list(zip(ok, meshes, specs)), desc="correspond: maps"):
+        try:
+            done += [(item, transfer_landmarks(reference, [m], k=k, refine=refine, extrinsic=extrinsic,
+                                               spectra=[ref_spec, sp])[0])]
+        except SCAN_FAULTS as exc:
+            fault(item, exc)
+    return done

@@ -15,8 +15,8 @@ def write_synthetic(out, *, n=5, n_vertices=30000, seed=0, mouth_hole=False, noi
     """Write ``n`` built-in synthetic scans (OBJ + MTL + PNG + landmarks + ground truth)."""
     import numpy as np
 
-    from mmbuild.io import save_landmarks, save_mesh_obj
     from mmbuild.datasets.synth.faces import make_face
+    from mmbuild.io import save_landmarks, save_mesh_obj
 
     if not 1 <= int(n) <= 100000:
         raise InputError("n", f"must be between 1 and 100000 scans, got {n}")

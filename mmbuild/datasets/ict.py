@@ -36,15 +36,17 @@ point: ``neutral`` (n, 3), the point on the neutral ICT surface, passed to
 
 from __future__ import annotations
 
-import numpy as np
-
 from dataclasses import dataclass
+
+import numpy as np
 from scipy.spatial import cKDTree
-from mmbuild.mesh import TexturedMesh, vertex_normals
+
+from mmbuild.datasets.ict_data import DATA_DIR, DEFAULT, GT_NAMES, IctData, load_ict, random_identity
+from mmbuild.datasets.ict_mesh import (_atlas_uv, _clean_faces, _components, _crop, _fill_triangles, _near, _paint,
+                                       _remesh, ict_colour, reference_triangles)
 from mmbuild.datasets.metrics import correspondence_spread, similarity_directions
 from mmbuild.datasets.synth.faces import resolve_pose
-from mmbuild.datasets.ict_mesh import _atlas_uv, _clean_faces, _components, _crop, _fill_triangles, _near, _paint, _remesh, ict_colour, reference_triangles
-from mmbuild.datasets.ict_data import DATA_DIR, DEFAULT, GT_NAMES, IctData, load_ict, random_identity
+from mmbuild.mesh import TexturedMesh, vertex_normals
 
 __all__ = ['DATA_DIR', 'DEFAULT', 'GT_NAMES', 'IctData', 'IctTruth', 'load_ict', 'random_identity', 'ict_colour', 'make_ict_scan', 'make_ict_database', 'ground_truth_points', 'correspondence_error', 'anatomical_points', 'reference_triangles', 'project_to_reference', 'true_identity_basis', 'learned_basis']
 
@@ -374,7 +376,7 @@ def true_identity_basis(data: IctData, res, model, *, k: int | None = None, weig
     -------
     (3n, c) float64
     """
-    from mmbuild.model.procrustes import procrustes
+    from mmbuild.geometry.procrustes import procrustes
 
     corners, bary, base = anatomical_points(data, res)
     uniq, inv = np.unique(corners, return_inverse=True)

@@ -5,11 +5,11 @@ MIT licence): the light npz of ``../shared/data/ict-facekit`` loaded as :class:`
 from __future__ import annotations
 
 import os
-import numpy as np
-
 from dataclasses import dataclass
 from functools import lru_cache
 from pathlib import Path
+
+import numpy as np
 
 __all__ = ['DATA_DIR', 'DEFAULT', 'GT_NAMES', 'IctData', 'load_ict', 'random_identity']
 

@@ -4,15 +4,16 @@ remeshing at any density, and a procedural per-person skin colour.
 
 from __future__ import annotations
 
-import numpy as np
-import scipy.sparse as sp
-
 from dataclasses import dataclass
 from functools import lru_cache
+
+import numpy as np
+import scipy.sparse as sp
 from scipy.sparse.linalg import spsolve
 from scipy.spatial import Delaunay, cKDTree
-from mmbuild.geometry.topology import boundary_loops
+
 from mmbuild.datasets.ict_data import IctData
+from mmbuild.geometry.topology import boundary_loops
 
 __all__ = ['ict_colour', 'reference_triangles']
 

@@ -2,13 +2,14 @@
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 
-from dataclasses import dataclass
-from mmbuild.geometry.laplacian import as_vertices_faces, cotangent_laplacian, mixed_voronoi_areas
 from mmbuild.errors import InputError
+from mmbuild.geometry.laplacian import as_vertices_faces, cotangent_laplacian, mixed_voronoi_areas
+from mmbuild.geometry.topology import boundary_vertices, vertex_adjacency
 from mmbuild.mesh import vertex_normals
-from mmbuild.geometry.topology import vertex_adjacency, boundary_vertices
 
 __all__ = ['Curvatures', 'curvatures', 'log_abs']
 

@@ -5,9 +5,9 @@ from __future__ import annotations
 import numpy as np
 import scipy.sparse as sp
 
-from mmbuild.geometry.laplacian import SPDSolver, as_vertices_faces, connected_components, cotangent_laplacian
 from mmbuild.errors import InputError
-from mmbuild.geometry.topology import vertex_adjacency, boundary_loops, boundary_vertices
+from mmbuild.geometry.laplacian import SPDSolver, as_vertices_faces, connected_components, cotangent_laplacian
+from mmbuild.geometry.topology import boundary_loops, boundary_vertices, vertex_adjacency
 
 __all__ = ['HeatGeodesics', 'heat_geodesic', 'boundary_distance', 'mask_distance', 'landmark_distances']
 

@@ -8,7 +8,6 @@ from dataclasses import dataclass
 
 import numpy as np
 
-
 log = logging.getLogger(__name__)
 
 

@@ -14,8 +14,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from mmbuild.landmarks import canonical_68
 from mmbuild.errors import InputError
+from mmbuild.landmarks import canonical_68
 from mmbuild.mesh import TexturedMesh
 
 __all__ = ["ScanReport", "check_landmarks", "check_scan", "landmark_scale", "orient_outwards",

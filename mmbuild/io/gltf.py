@@ -12,8 +12,7 @@ from pathlib import Path
 import numpy as np
 
 from mmbuild.errors import InputError
-
-from mmbuild.io._raw import _Raw, _merged
+from mmbuild.io._raw import _merged, _Raw
 from mmbuild.io.files import _inside
 
 log = logging.getLogger(__name__)

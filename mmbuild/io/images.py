@@ -14,7 +14,6 @@ import numpy as np
 import OpenImageIO as oiio
 
 from mmbuild.errors import InputError
-
 from mmbuild.io.files import _atomic_write, _existing_file
 
 log = logging.getLogger(__name__)

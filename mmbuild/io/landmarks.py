@@ -11,7 +11,6 @@ from pathlib import Path
 import numpy as np
 
 from mmbuild.errors import InputError
-
 from mmbuild.io.files import _atomic_write, _decode_text, _existing_file, _write_bytes_atomic
 
 log = logging.getLogger(__name__)

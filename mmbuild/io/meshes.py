@@ -11,8 +11,6 @@ from pathlib import Path
 import numpy as np
 
 from mmbuild.errors import InputError
-from mmbuild.mesh import TexturedMesh, check_mesh
-
 from mmbuild.io._raw import _dedupe_rows
 from mmbuild.io.files import _existing_file
 from mmbuild.io.gltf import _read_gltf
@@ -21,6 +19,7 @@ from mmbuild.io.landmarks import find_landmarks, load_landmarks
 from mmbuild.io.obj import _read_obj
 from mmbuild.io.off import _read_off
 from mmbuild.io.ply import _read_ply
+from mmbuild.mesh import TexturedMesh, check_mesh
 
 log = logging.getLogger(__name__)
 

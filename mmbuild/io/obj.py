@@ -11,12 +11,11 @@ from pathlib import Path
 import numpy as np
 
 from mmbuild.errors import InputError
-from mmbuild.mesh import TexturedMesh, check_mesh
-
-from mmbuild.io._raw import _Raw, _fan_corners
+from mmbuild.io._raw import _fan_corners, _Raw
 from mmbuild.io.files import _decode_text, _inside, _write_bytes_atomic
 from mmbuild.io.images import load_image, write_image
 from mmbuild.io.landmarks import save_landmarks
+from mmbuild.mesh import TexturedMesh, check_mesh
 
 log = logging.getLogger(__name__)
 

@@ -10,8 +10,7 @@ from pathlib import Path
 import numpy as np
 
 from mmbuild.errors import InputError
-
-from mmbuild.io._raw import _Raw, _fan_corners
+from mmbuild.io._raw import _fan_corners, _Raw
 from mmbuild.io.files import _decode_text
 
 log = logging.getLogger(__name__)

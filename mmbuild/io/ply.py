@@ -12,8 +12,7 @@ from pathlib import Path
 import numpy as np
 
 from mmbuild.errors import InputError
-
-from mmbuild.io._raw import _Raw, _dedupe_rows, _fan_corners, _merged
+from mmbuild.io._raw import _dedupe_rows, _fan_corners, _merged, _Raw
 from mmbuild.io.files import _inside, _write_bytes_atomic
 from mmbuild.io.images import load_image
 

@@ -23,9 +23,9 @@ import logging
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from mmbuild.errors import InputError
 from mmbuild.io import MESH_SUFFIXES, find_landmarks, load_mesh
 from mmbuild.io.meshes import UNITS_MM
-from mmbuild.errors import InputError
 from mmbuild.mesh import TexturedMesh
 
 __all__ = ["MESH_SUFFIXES", "TEXTURE_SIDECAR_SUFFIXES", "UNITS_MM", "ScanSource", "discover_scans",

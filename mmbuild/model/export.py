@@ -44,15 +44,15 @@ import h5py
 import numpy as np
 
 from mmbuild import __version__
-from mmbuild.io.files import atomic_path
 from mmbuild.errors import InputError
+from mmbuild.io.files import atomic_path
 from mmbuild.model.model import Model
 
 __all__ = [
     "save_statismo",
     "load_statismo",
-    "save_npz",
-    "load_npz",
+    "save_model_npz",
+    "load_model_npz",
     "save_component_meshes",
     "write_ply",
     "save_eos",
@@ -364,7 +364,7 @@ def load_statismo(path) -> Model:
 # npz
 # --------------------------------------------------------------------------------------
 
-def save_npz(path, model: Model) -> Path:
+def save_model_npz(path, model: Model) -> Path:
     """Write a model losslessly (float64) as an uncompressed ``.npz`` (atomic).
 
     Parameters
@@ -398,12 +398,12 @@ def save_npz(path, model: Model) -> Path:
     with atomic_path(path) as tmp:
         with open(tmp, "xb") as fh:
             np.savez(fh, **arrays)
-    log.info("save_npz: wrote %s (%d vertices)", path, n)
+    log.info("save_model_npz: wrote %s (%d vertices)", path, n)
     return path
 
 
-def load_npz(path) -> Model:
-    """Read a model written by :func:`save_npz` (never unpickles).
+def load_model_npz(path) -> Model:
+    """Read a model written by :func:`save_model_npz` (never unpickles).
 
     Raises
     ------

@@ -23,8 +23,8 @@ import numpy as np
 from mmbuild.align.groupwise import landmark_pixels, tps_map
 from mmbuild.errors import InputError
 from mmbuild.mesh import TexturedMesh
-from mmbuild.uv.resample import Template, resample
 from mmbuild.uv.layout import UVLayout
+from mmbuild.uv.resample import Template, resample
 from mmbuild.uv.scan import unwrap_scan
 
 __all__ = ["Reference", "load_reference", "FitResult", "fit_scan"]

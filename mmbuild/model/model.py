@@ -33,14 +33,16 @@ Units are those of the input (millimetres by convention); see
 from __future__ import annotations
 
 import logging
-import numpy as np
-
 from dataclasses import dataclass
 from typing import NamedTuple
+
+import numpy as np
+
 from mmbuild.errors import InputError
+from mmbuild.geometry.procrustes import Similarity, _umeyama
 from mmbuild.mesh import TexturedMesh
-from mmbuild.model.procrustes import Similarity, _ALIGNMENTS, _check_shapes_and_mask, _umeyama, generalised_procrustes
 from mmbuild.model.pca import pca
+from mmbuild.model.procrustes import _ALIGNMENTS, _check_shapes_and_mask, generalised_procrustes
 
 __all__ = ['Projection', 'Sample', 'Model', 'build_model']
 

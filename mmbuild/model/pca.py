@@ -3,10 +3,11 @@
 from __future__ import annotations
 
 import logging
-import numpy as np
-
 from dataclasses import dataclass
+
+import numpy as np
 from scipy.linalg import solve_triangular
+
 from mmbuild.errors import InputError
 
 __all__ = ['PCAResult', 'pca']

@@ -3,7 +3,6 @@
 * :func:`fit_circle` / :func:`fit_sphere` — Coope's linear least-squares fit
   (I. D. Coope, *Circle fitting by linear and nonlinear least squares*, 1993):
   ``|x - c|^2 = r^2`` is linear in ``(2c, r^2 - |c|^2)``.
-* :func:`similarity_procrustes` — Umeyama's closed-form similarity alignment.
 * :func:`place` — orientation (landmarks onto :func:`mmbuild.landmarks.canonical_68`
   by similarity Procrustes, or a documented heuristic without them) followed by
   the translation that puts the cylinder axis / sphere centre at the origin
@@ -21,6 +20,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from mmbuild.errors import InputError
+from mmbuild.geometry.procrustes import procrustes
 from mmbuild.mesh import TexturedMesh
 
 __all__ = [
@@ -29,7 +29,6 @@ __all__ = [
     "Placement",
     "fit_circle",
     "fit_sphere",
-    "similarity_procrustes",
     "canonical_rotation",
     "heuristic_rotation",
     "place",
@@ -124,39 +123,6 @@ def fit_sphere(points: np.ndarray) -> SphereFit:
     return SphereFit(c, r, rms)
 
 
-def similarity_procrustes(source: np.ndarray, target: np.ndarray, *, scale: bool = True):
-    """Least-squares similarity transform taking ``source`` onto ``target`` (Umeyama 1991).
-
-    Parameters
-    ----------
-    source, target : (k, 3) float64
-        Corresponding points.
-    scale : bool
-        Solve for a scale factor (else rigid).
-
-    Returns
-    -------
-    R : (3, 3) float64
-        Proper rotation (det +1).
-    s : float
-    t : (3,) float64
-        ``target ≈ s * source @ R.T + t``.
-    """
-    a = np.asarray(source, dtype=np.float64)
-    b = np.asarray(target, dtype=np.float64)
-    if a.shape != b.shape or a.ndim != 2 or a.shape[1] != 3:
-        raise ValueError(f"source and target must both have shape (k, 3), got {a.shape} and {b.shape}")
-    ma, mb = a.mean(0), b.mean(0)
-    a0, b0 = a - ma, b - mb
-    U, S, Vt = np.linalg.svd(b0.T @ a0)
-    d = np.sign(np.linalg.det(U @ Vt)) or 1.0
-    D = np.diag([1.0, 1.0, d])
-    R = U @ D @ Vt
-    s = float((S * np.diag(D)).sum() / (a0 ** 2).sum()) if scale else 1.0
-    t = mb - s * R @ ma
-    return R, s, t
-
-
 def canonical_rotation(landmarks: np.ndarray) -> np.ndarray:
     """Rotation taking 68 iBUG landmarks to the canonical orientation (y up, facing +z).
 
@@ -173,7 +139,7 @@ def canonical_rotation(landmarks: np.ndarray) -> np.ndarray:
     lm = np.asarray(landmarks, dtype=np.float64)
     if lm.shape != (68, 3):
         raise ValueError(f"landmarks must have shape (68, 3) for canonical orientation, got {lm.shape}")
-    R, _, _ = similarity_procrustes(lm, canonical_68())
+    R = procrustes(lm, canonical_68()).rotation
     return R
 
 

@@ -13,8 +13,8 @@ import numpy as np
 
 from mmbuild.errors import InputError
 from mmbuild.mesh import vertex_normals
-from mmbuild.uv.rasterise import UVRasteriser, interpolate
 from mmbuild.uv.layout import UVTriangles
+from mmbuild.uv.rasterise import UVRasteriser, interpolate
 
 __all__ = ["render_mesh", "view_rotation"]
 

@@ -29,9 +29,9 @@ import numpy as np
 
 from mmbuild.errors import InputError
 from mmbuild.mesh import TexturedMesh, vertex_normals
+from mmbuild.uv.layout import UVLayout, auto_layout, unwrap
 from mmbuild.uv.placement import Placement, place
 from mmbuild.uv.rasterise import Rasterisation, UVRasteriser, interpolate, sample_texture
-from mmbuild.uv.layout import UVLayout, auto_layout, unwrap
 
 __all__ = ["UVImages", "unwrap_scan", "save_uv_images", "load_uv_images", "preview_image"]
 

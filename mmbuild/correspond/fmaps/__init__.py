@@ -50,19 +50,12 @@ Where this departs from the paper
   (:func:`zoomout`), which measured better than spectral ICP.
 """
 
-from mmbuild.correspond.fmaps.pairwise import (  # noqa: F401
-    descriptor_coefficients,
-    orientation_operators,
-    pairwise_map,
-    fmap_energy)
+from mmbuild.correspond.fmaps.filters import (CycleCheck, DistanceTest, cycle_consistent,  # noqa: F401
+                                              fmap_distance_test, fmap_region)
 from mmbuild.correspond.fmaps.groupwise import GroupwiseMaps, groupwise_maps, nearest_orthogonal  # noqa: F401
-from mmbuild.correspond.fmaps.pointmaps import p2p_from_fmap, mutual_nearest, fmap_from_p2p  # noqa: F401
-from mmbuild.correspond.fmaps.refine import Refinement, zoomout, spectral_icp  # noqa: F401
-from mmbuild.correspond.fmaps.filters import (  # noqa: F401
-    DistanceTest,
-    fmap_distance_test,
-    fmap_region,
-    CycleCheck,
-    cycle_consistent)
+from mmbuild.correspond.fmaps.pairwise import (descriptor_coefficients, fmap_energy,  # noqa: F401
+                                               orientation_operators, pairwise_map)
+from mmbuild.correspond.fmaps.pointmaps import fmap_from_p2p, mutual_nearest, p2p_from_fmap  # noqa: F401
+from mmbuild.correspond.fmaps.refine import Refinement, spectral_icp, zoomout  # noqa: F401
 
 __all__ = ['descriptor_coefficients', 'orientation_operators', 'pairwise_map', 'fmap_energy', 'GroupwiseMaps', 'groupwise_maps', 'nearest_orthogonal', 'p2p_from_fmap', 'mutual_nearest', 'fmap_from_p2p', 'Refinement', 'zoomout', 'spectral_icp', 'DistanceTest', 'fmap_distance_test', 'fmap_region', 'CycleCheck', 'cycle_consistent']

@@ -3,12 +3,13 @@
 
 from __future__ import annotations
 
-import numpy as np
-
 from dataclasses import dataclass
+
+import numpy as np
 from sklearn.neighbors import KDTree
-from mmbuild.errors import InputError
+
 from mmbuild.correspond.fmaps.pairwise import _evecs, _fmap, _indices, _weight
+from mmbuild.errors import InputError
 
 __all__ = ['DistanceTest', 'fmap_distance_test', 'fmap_region', 'CycleCheck', 'cycle_consistent']
 

@@ -6,13 +6,14 @@ from __future__ import annotations
 
 import logging
 import time
+from dataclasses import dataclass
+from typing import Sequence
+
 import numpy as np
 import scipy.linalg
 
-from dataclasses import dataclass
-from typing import Sequence
-from mmbuild.errors import InputError
 from mmbuild.correspond.fmaps.pairwise import DEFAULT_BLAS_THREADS, _blas, _check_k, _evals, _weight
+from mmbuild.errors import InputError
 
 __all__ = ['GroupwiseMaps', 'groupwise_maps', 'nearest_orthogonal']
 

@@ -4,15 +4,15 @@ term, and the descriptor projections they are solved from (conventions: :mod:`mm
 
 from __future__ import annotations
 
-from contextlib import nullcontext
-
 import logging
 import time
+from contextlib import nullcontext
+
 import numpy as np
 import scipy.linalg
 import scipy.sparse as sp
-
 from threadpoolctl import threadpool_limits
+
 from mmbuild.errors import InputError
 
 __all__ = ['descriptor_coefficients', 'orientation_operators', 'pairwise_map', 'fmap_energy']

@@ -4,15 +4,16 @@ nearest neighbours, brute force or guided by the mesh graph.
 
 from __future__ import annotations
 
+from functools import cached_property
+
 import numpy as np
 import scipy.sparse as sp
-
-from mmbuild.geometry.topology import vertex_adjacency
-
-from functools import cached_property
 from sklearn.neighbors import KDTree
+
+from mmbuild.correspond.fmaps.pairwise import (DEFAULT_BLAS_THREADS, _blas, _evecs, _faces, _fmap, _indices, _mass,
+                                               _mass_times)
 from mmbuild.errors import InputError
-from mmbuild.correspond.fmaps.pairwise import DEFAULT_BLAS_THREADS, _blas, _evecs, _faces, _fmap, _indices, _mass, _mass_times
+from mmbuild.geometry.topology import vertex_adjacency
 
 __all__ = ['p2p_from_fmap', 'mutual_nearest', 'fmap_from_p2p']
 

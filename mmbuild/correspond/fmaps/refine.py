@@ -3,14 +3,15 @@
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 import scipy.sparse as sp
 
-from dataclasses import dataclass
-from mmbuild.errors import InputError
+from mmbuild.correspond.fmaps.groupwise import nearest_orthogonal
 from mmbuild.correspond.fmaps.pairwise import DEFAULT_BLAS_THREADS, _blas, _check_k, _evecs, _fmap, _mass, _mass_times
 from mmbuild.correspond.fmaps.pointmaps import _guides, _p2p
-from mmbuild.correspond.fmaps.groupwise import nearest_orthogonal
+from mmbuild.errors import InputError
 
 __all__ = ['Refinement', 'zoomout', 'spectral_icp']
 

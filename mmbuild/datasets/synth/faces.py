@@ -3,14 +3,16 @@
 from __future__ import annotations
 
 import logging
-import numpy as np
-
 from dataclasses import dataclass
+
+import numpy as np
 from scipy.ndimage import gaussian_filter1d
 from scipy.spatial import Delaunay, cKDTree
-from mmbuild.mesh import TexturedMesh, vertex_normals
-from mmbuild.datasets.synth.surface import LANDMARK_ST, N_EXPRESSION, N_IDENTITY, S_LIMIT, T_RANGE, _DEG, _MOUTH_S, _evaluate, _lens_half, _mouth_line, _pad, s_limit, surface_normals
+
+from mmbuild.datasets.synth.surface import (_DEG, _MOUTH_S, LANDMARK_ST, N_EXPRESSION, N_IDENTITY, S_LIMIT, T_RANGE,
+                                            _evaluate, _lens_half, _mouth_line, _pad, s_limit, surface_normals)
 from mmbuild.datasets.synth.texture import _identity_texture_seed, texture_color
+from mmbuild.mesh import TexturedMesh, vertex_normals
 
 __all__ = ['SynthFace', 'inner_lip_lines', 'resolve_pose', 'random_identity', 'random_expression', 'random_pose', 'make_face', 'make_database']
 

@@ -33,8 +33,8 @@ Between-person variation (:func:`random_identity`) moves the face 3.4 mm RMS on 
 from __future__ import annotations
 
 import numpy as np
-
 from scipy.interpolate import CubicSpline
+
 from mmbuild.landmarks import MIRROR_68
 
 __all__ = ['IDENTITY_NAMES', 'EXPRESSION_NAMES', 'N_IDENTITY', 'N_EXPRESSION', 'S_LIMIT', 'T_RANGE', 'LANDMARK_ST', 's_limit', 'in_domain', 'evaluate', 'surface_normals']

@@ -3,11 +3,15 @@
 from __future__ import annotations
 
 import hashlib
+
 import cv2
 import numpy as np
-
 from scipy.spatial import cKDTree
-from mmbuild.datasets.synth.surface import N_IDENTITY, S_LIMIT, T_RANGE, _CORNER_S, _DEG, _DETAIL_CACHE, _EYE_IN, _EYE_OUT, _EYE_R, _IRIS_S, _IRIS_T, _MOUTH_S, _MOUTH_T, _Profile, _R_ARC, _brow_curve, _check_st, _eye_frame, _g, _g2, _lens_half, _lower_border, _mouth_line, _pad, _smoothstep, _sym, _upper_border
+
+from mmbuild.datasets.synth.surface import (_CORNER_S, _DEG, _DETAIL_CACHE, _EYE_IN, _EYE_OUT, _EYE_R, _IRIS_S, _IRIS_T,
+                                            _MOUTH_S, _MOUTH_T, _R_ARC, N_IDENTITY, S_LIMIT, T_RANGE, _brow_curve,
+                                            _check_st, _eye_frame, _g, _g2, _lens_half, _lower_border, _mouth_line,
+                                            _pad, _Profile, _smoothstep, _sym, _upper_border)
 
 __all__ = ['texture_color']
 #: ``LANDMARK_ST`` is (68, 2) float64: canonical coordinates of the 68 iBUG landmarks.
