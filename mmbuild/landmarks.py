@@ -85,7 +85,7 @@ MIRROR_68 = _mirror()
 # The subject's right half and the midline of the canonical configuration (mm): the
 # landmarks of the mean face of mmbuild.datasets.synth, ``evaluate(LANDMARK_ST)`` rounded to 0.01
 # mm (the rows with x <= 0); the left half is their mirror image. Regenerate these rows
-# whenever the synthetic mean face changes (tests/test_synth.py checks the agreement).
+# whenever the synthetic mean face changes (tests/datasets/test_synth.py checks the agreement).
 # --- generated: canonical-68 ---
 _RIGHT_AND_MIDLINE = {
     0: (-72.60, 34.00, -2.54),

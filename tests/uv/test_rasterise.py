@@ -24,7 +24,7 @@ def test_every_shader_compiles(vert, frag):
 def test_shader_folder_has_only_tested_shaders():
     from pathlib import Path
 
-    folder = Path(__file__).resolve().parents[1] / "shaders"
+    folder = Path(__file__).resolve().parents[2] / "shaders"
     files = {p.name for p in folder.iterdir() if p.suffix in (".vert", ".frag", ".geom", ".glsl")}
     assert files == {name for pair in SHADERS for name in pair}
 

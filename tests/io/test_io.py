@@ -17,7 +17,7 @@ from mmbuild.io import (find_landmarks, load_image, load_landmark_indices, load_
 from mmbuild.io.files import _atomic_write
 from mmbuild.mesh import TexturedMesh
 
-DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
+DATA = Path(__file__).resolve().parents[2].parent / "shared" / "data"
 JAMES = DATA / "menpo3d-james"
 LEE = DATA / "lee-perry-smith"
 needs_james = pytest.mark.skipif(not (JAMES / "james.obj").is_file(),
