@@ -7,6 +7,7 @@ from __future__ import annotations
 import logging
 import time
 from contextlib import nullcontext
+from typing import NamedTuple
 
 import numpy as np
 import scipy.linalg
@@ -394,15 +395,27 @@ def pairwise_map(evals_1: np.ndarray, evecs_1: np.ndarray, mass_1, F_1: np.ndarr
     fc2 = _faces("faces_2", faces_2, e2.shape[0]) if orient else None
     t0 = time.perf_counter()
     with _blas(blas_threads):
-        C = _pairwise(l1, e1, M1, f1, fc1, l2, e2, M2, f2, fc2, w_desc, w_comm, w_orient, n_orient,
-                      normalize)
+        C = _pairwise(_Side(l1, e1, M1, f1, fc1), _Side(l2, e2, M2, f2, fc2), w_desc=w_desc, w_comm=w_comm,
+                      w_orient=w_orient, n_orient=n_orient, normalize=normalize)
     log.debug("pairwise_map: k=(%d,%d), %d functions, orient=%s, %.3f s", k1, k2, f1.shape[1],
               w_orient > 0, time.perf_counter() - t0)
     return C
 
 
-def _pairwise(l1, e1, M1, f1, fc1, l2, e2, M2, f2, fc2, w_desc, w_comm, w_orient, n_orient,
-              normalize):
+class _Side(NamedTuple):
+    """One mesh of a pairwise map: eigenvalues (k,), eigenvectors (n, k), mass (n, n), functions
+    (n, t) and faces (m, 3) (``None``: no orientation term)."""
+
+    evals: np.ndarray
+    evecs: np.ndarray
+    mass: object
+    functions: np.ndarray
+    faces: np.ndarray | None
+
+
+def _pairwise(side_1: _Side, side_2: _Side, *, w_desc, w_comm, w_orient, n_orient, normalize):
+    l1, e1, M1, f1, fc1 = side_1
+    l2, e2, M2, f2, fc2 = side_2
     (f1, A1), (f2, A2) = _project(e1, M1, f1, normalize), _project(e2, M2, f2, normalize)
     t = A1.shape[1]
     mask = _lap_mask(l1, l2, max(l1.max(), l2.max()))
