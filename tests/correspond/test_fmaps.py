@@ -12,6 +12,7 @@ from scipy.spatial import Delaunay
 from sklearn.neighbors import KDTree
 
 from mmbuild.correspond import fmaps as fm
+from mmbuild.correspond.fmaps import pointmaps
 from mmbuild.correspond.descriptors import hks, wks
 from mmbuild.errors import InputError
 from mmbuild.geometry.laplacian import eigenbasis
@@ -450,7 +451,7 @@ def test_mesh_guided_p2p_matches_exact_nearest_neighbours(two_faces, monkeypatch
     C = fmap(s1, s2)
     for k, C_k in ((30, C), (60, fm.zoomout(C, s1.b.evecs, s2.b.evecs, s2.b.mass).C_21)):
         exact = fm.p2p_from_fmap(C_k, s1.b.evecs, s2.b.evecs, faces_1=s1.f, faces_2=s2.f)
-        monkeypatch.setattr(fm, "_GRAPH_PAIRS", 0)   # force the guided search on these small meshes
+        monkeypatch.setattr(pointmaps, "_GRAPH_PAIRS", 0)   # force the guided search on these small meshes
         guided = fm.p2p_from_fmap(C_k, s1.b.evecs, s2.b.evecs, faces_1=s1.f, faces_2=s2.f)
         monkeypatch.undo()
         same = np.mean(guided == exact)
@@ -479,7 +480,7 @@ def test_mesh_guided_p2p_handles_disconnected_pieces(two_faces, monkeypatch):
     e2 = np.vstack([s2.b.evecs, s2.b.evecs[src] + 1e-4 * rng.standard_normal((7, s2.b.evecs.shape[1]))])
     f2 = np.vstack([s2.f, [[n2, n2 + 1, n2 + 2]], [[n2 + 3, n2 + 4, n2 + 5], [n2 + 3, n2 + 5, n2 + 6]]])
     exact = fm.p2p_from_fmap(C, s1.b.evecs, e2)
-    monkeypatch.setattr(fm, "_GRAPH_PAIRS", 0)
+    monkeypatch.setattr(pointmaps, "_GRAPH_PAIRS", 0)
     guided = fm.p2p_from_fmap(C, s1.b.evecs, e2, faces_1=s1.f, faces_2=f2)
     assert guided.shape == (n2 + 7,)
     assert np.array_equal(guided[n2:], exact[n2:])
