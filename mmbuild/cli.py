@@ -182,11 +182,20 @@ def _report_build(res, out: Path) -> None:
 
 def _cmd_build(args) -> int:
     from mmbuild.build import build
+    from mmbuild.engine import start_engine
     from mmbuild.io.scans import discover_scans
+    from mmbuild.progress import progress
 
     cfg = _build_config(args)  # a bad option is refused before any scan is read
     out = output_folder(args.output)
-    res = build(discover_scans(args.scans_dir), out, cfg, progress=not args.quiet)
+    scans = discover_scans(args.scans_dir)
+    engine = start_engine(workers=args.workers, scheduler=args.scheduler, progress=progress(not args.quiet))
+    try:
+        if getattr(engine, "dashboard_link", None):
+            print(f"Dask: {engine.workers} worker(s), dashboard {engine.dashboard_link}", flush=True)
+        res = build(scans, out, cfg, progress=not args.quiet, engine=engine)
+    finally:
+        engine.close()
     _report_build(res, Path(args.output))
     return 0
 
@@ -501,6 +510,11 @@ def build_parser() -> argparse.ArgumentParser:
                          "(default: mm)")
     bd.add_argument("--allow-outside-paths", dest="allow_outside_paths", action="store_true", default=None,
                     help="follow texture/material paths that leave a scan's folder")
+    bd.add_argument("--workers", type=_positive_int(1, 4096), default=None,
+                    help="single-threaded worker processes of a local Dask cluster (default: the machine's cores; "
+                         "1: in this process)")
+    bd.add_argument("--scheduler", default=None, metavar="tcp://HOST:PORT",
+                    help="run on an existing Dask cluster (its workers must see the scans and OUT)")
     bd.set_defaults(func=_cmd_build)
 
     co = command("correspond", "functional-map landmarks for scans without landmarks")

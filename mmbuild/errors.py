@@ -29,6 +29,9 @@ class InputError(MmbuildError, ValueError):
         self.problem = "; ".join(ln.strip() for ln in str(problem).splitlines() if ln.strip())
         super().__init__(f"{self.source}: {self.problem}")
 
+    def __reduce__(self):  # picklable: a fault raised on a cluster worker is re-raised here
+        return (type(self), (self.source, self.problem))
+
 
 #: what a bad scan raises: a build records the scan and goes on (a programming error is none
 #: of these and still fails loudly)

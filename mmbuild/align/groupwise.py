@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import logging
 from dataclasses import dataclass
+from functools import partial
 from typing import Callable
 
 import cv2
@@ -27,6 +28,7 @@ import numpy as np
 from mmbuild.align.flow import compose_maps, estimate_flow
 from mmbuild.align.tps import dense_map, fit_tps
 from mmbuild.align.warps import identity_map, warp_image, warp_mask
+from mmbuild.engine import LocalEngine
 from mmbuild.uv.layout import UVLayout, project
 
 __all__ = ["landmark_pixels", "map_points", "reference_landmarks", "tps_map", "feature_control_points",
@@ -330,7 +332,7 @@ def groupwise_flow(n_scans: int, load: Callable[[int], tuple], get_map: Callable
                    put_map: Callable[[int, np.ndarray], None], *, rounds: int = 3,
                    min_coverage: float = 0.5, scale: float = 1.0, flow_kwargs: dict | None = None,
                    anchors: tuple | None = None, target_scans=None, target_rounds: int | None = None,
-                   progress: Callable | None = None) -> list:
+                   progress: Callable | None = None, engine=None) -> list:
     """Groupwise optical-flow refinement of every scan's map.
 
     Parameters
@@ -363,13 +365,17 @@ def groupwise_flow(n_scans: int, load: Callable[[int], tuple], get_map: Callable
         (default: every round).
     progress : callable, optional
         Wraps an iterable (e.g. a tqdm factory) for progress reporting.
+    engine : mmbuild.engine.LocalEngine or DaskEngine, optional
+        Where the per-scan work runs (default: here, in order); the mean is a sum of
+        per-scan partial sums, the flow one task per scan. On a cluster ``load``,
+        ``get_map`` and ``put_map`` run on the workers.
 
     Returns
     -------
     list of FlowRound
     """
     flow_kwargs = dict(flow_kwargs or {})
-    wrap = progress or (lambda it, **_: it)
+    eng = engine or LocalEngine(progress)
     history = []
     if target_scans is not None:
         target_scans = np.asarray(target_scans, dtype=bool)
@@ -377,44 +383,60 @@ def groupwise_flow(n_scans: int, load: Callable[[int], tuple], get_map: Callable
             raise ValueError(f"target_scans must be a (n_scans,) = ({n_scans},) bool array with at least one "
                              f"True, got shape {target_scans.shape}")
     for r in range(rounds):
-        # 1. the reference: masked mean of the currently warped scans (streamed)
-        acc = cnt = None
+        # 1. the reference: masked mean of the currently warped scans (a sum of per-scan parts)
         use = (np.ones(n_scans, bool) if target_scans is None or (target_rounds is not None and r >= target_rounds)
                else target_scans)
-        for i in wrap([i for i in range(n_scans) if use[i]], desc=f"flow {r + 1}/{rounds}: mean"):
-            feat, mask = load(i)
-            warped, wmask = warp_with_map(feat, mask, get_map(i))
-            if acc is None:
-                acc = np.zeros(warped.shape, np.float64)
-                cnt = np.zeros(wmask.shape, np.float64)
-            acc[wmask] += warped[wmask]
-            cnt += wmask
+        acc, cnt = eng.total(partial(_warped_sum, load, get_map), [i for i in range(n_scans) if use[i]],
+                             desc=f"flow {r + 1}/{rounds}: mean")
         ref_mask = cnt >= max(1.0, min_coverage * int(use.sum()))
         ref = np.where(ref_mask[..., None], acc / np.maximum(cnt, 1)[..., None], 0).astype(np.float32)
-        # 2. every scan's flow against the reference
+        # 2. every scan's flow against the reference (a task per scan)
         total_flow, total_res, n_px = 0.0, 0.0, 0
-        for i in wrap(range(n_scans), desc=f"flow {r + 1}/{rounds}: align"):
-            feat, mask = load(i)
-            m = get_map(i)
-            warped, wmask = warp_with_map(feat, mask, m)
-            both = wmask & ref_mask
-            if not both.any():
-                log.warning("scan %d does not overlap the reference; its map is unchanged", i)
+        step = partial(_flow_scan, load, get_map, put_map, ref, ref_mask, scale, flow_kwargs, anchors)
+        for part in eng.map(step, range(n_scans), desc=f"flow {r + 1}/{rounds}: align"):
+            if part is None:
                 continue
-            total_res += float(np.abs(warped[both] - ref[both]).mean()) * both.sum()
-            flow = _flow_at_scale(ref, warped, ref_mask, wmask, scale, flow_kwargs)
-            new = compose_maps(m, flow)
-            if anchors is not None and anchors[2][i]:
-                new = anchor_map(new, anchors[0], anchors[1][i],
-                                 strength=float(anchors[3]) if len(anchors) > 3 else 1.0)
-            put_map(i, new)
-            mag = np.linalg.norm(flow, axis=2)[both]
-            total_flow += float(mag.sum())
-            n_px += int(both.sum())
+            total_res += part[0]
+            total_flow += part[1]
+            n_px += part[2]
         stats = FlowRound(r, total_flow / max(n_px, 1), total_res / max(n_px, 1))
         log.info("flow round %d: mean flow %.3f px, residual %.4f", r, stats.mean_flow_px, stats.residual)
         history.append(stats)
     return history
+
+
+def _warped_sum(load, get_map, i):
+    """Scan ``i``'s part of the reference mean: its warped feature where valid (float64,
+    0 elsewhere) and its warped mask."""
+    feat, mask = load(i)
+    warped, wmask = warp_with_map(feat, mask, get_map(i))
+    acc = np.zeros(warped.shape, np.float64)
+    acc[wmask] += warped[wmask]
+    return acc, wmask.astype(np.float64)
+
+
+def _flow_scan(load, get_map, put_map, ref, ref_mask, scale, flow_kwargs, anchors, i):
+    """One scan's flow onto the reference, composed into its map (stored with ``put_map``).
+
+    Returns
+    -------
+    (residual sum, flow length sum, pixels) or None when the scan misses the reference
+    """
+    feat, mask = load(i)
+    m = get_map(i)
+    warped, wmask = warp_with_map(feat, mask, m)
+    both = wmask & ref_mask
+    if not both.any():
+        log.warning("scan %d does not overlap the reference; its map is unchanged", i)
+        return None
+    res = float(np.abs(warped[both] - ref[both]).mean()) * both.sum()
+    flow = _flow_at_scale(ref, warped, ref_mask, wmask, scale, flow_kwargs)
+    new = compose_maps(m, flow)
+    if anchors is not None and anchors[2][i]:
+        new = anchor_map(new, anchors[0], anchors[1][i], strength=float(anchors[3]) if len(anchors) > 3 else 1.0)
+    put_map(i, new)
+    mag = np.linalg.norm(flow, axis=2)[both]
+    return res, float(mag.sum()), int(both.sum())
 
 
 def _flow_at_scale(ref, src, ref_mask, src_mask, scale, flow_kwargs):
@@ -572,6 +594,9 @@ class TPSFailure(ValueError):
         self.index = int(index)
         self.error = error
 
+    def __reduce__(self):  # picklable (raised on a cluster worker, re-raised here)
+        return (TPSFailure, (self.index, self.error))
+
 
 @dataclass(frozen=True, eq=False)
 class AlignResult:
@@ -612,7 +637,7 @@ def align_scans(scan_pixels: np.ndarray, ref_pixels: np.ndarray, size, load: Cal
                 tps_stride: int = 8, extra: dict | None = None, flow: bool = True, flow_rounds: int = 3,
                 flow_scale: float = 1.0, flow_kwargs: dict | None = None, anchor: bool = True,
                 target_scans=None, target_rounds: int | None = None, flow_gate: Callable[[], bool] | None = None,
-                local_radius: float | None = None, progress: Callable | None = None) -> AlignResult:
+                local_radius: float | None = None, progress: Callable | None = None, engine=None) -> AlignResult:
     """Every scan's map onto the reference: landmark TPS, groupwise flow, landmark re-estimation.
 
     Pass after pass: a TPS through each scan's current landmarks (smoothing by
@@ -655,6 +680,8 @@ def align_scans(scan_pixels: np.ndarray, ref_pixels: np.ndarray, size, load: Cal
         through :func:`local_residual` of this radius (px), so landmarks as clean as the
         flow stay (nearly) exact while the map far from them keeps the smooth spline.
     progress : callable, optional
+    engine : mmbuild.engine.LocalEngine or DaskEngine, optional
+        Where the per-scan TPS and flow run (default: here, in order).
 
     Returns
     -------
@@ -672,7 +699,7 @@ def align_scans(scan_pixels: np.ndarray, ref_pixels: np.ndarray, size, load: Cal
         raise ValueError(f"trusted must have shape ({n},), got {trusted.shape}")
     noise = noise or LandmarkNoise(0.0, 0.0, 1.0)
     extra = extra or {}
-    wrap = progress or (lambda it, **_: it)
+    eng = engine or LocalEngine(progress)
     use_flow = flow and flow_rounds > 0
     n_pass = 1
     if use_flow:
@@ -683,16 +710,9 @@ def align_scans(scan_pixels: np.ndarray, ref_pixels: np.ndarray, size, load: Cal
     history = []
     first = noise
     for p in range(n_pass):
-        for j in wrap(range(n), desc="tps" if n_pass == 1 else f"tps {p + 1}/{n_pass}"):
-            lam = tps_regularisation + (noise.landmark_regularisation() if trusted[j] else 0.0)
-            try:
-                m = tps_map(cur[j], ref_pixels, size, regularisation=lam, stride=tps_stride, extra=extra.get(j))
-                if local_radius and trusted[j] and noise.tps_regularisation > 0 and extra.get(j) is None:
-                    resid = cur[j] - map_points(m, ref_pixels)
-                    m = m + noise.anchor_strength * local_residual(ref_pixels, resid, size, radius=local_radius)
-            except (ValueError, np.linalg.LinAlgError) as exc:
-                raise TPSFailure(j, exc) from None
-            put_map(j, m)
+        step = partial(_tps_scan, put_map, cur, trusted, ref_pixels, size, noise, tps_regularisation, tps_stride,
+                       extra, local_radius)
+        eng.map(step, range(n), desc="tps" if n_pass == 1 else f"tps {p + 1}/{n_pass}")
         if not use_flow:
             break
         if p == 0 and flow_gate is not None and not flow_gate():
@@ -704,7 +724,7 @@ def align_scans(scan_pixels: np.ndarray, ref_pixels: np.ndarray, size, load: Cal
             anchors = (ref_pixels, cur, trusted, noise.anchor_strength)
         history += groupwise_flow(n, load, get_map, put_map, rounds=flow_rounds, scale=flow_scale,
                                   flow_kwargs=flow_kwargs, anchors=anchors, target_scans=target_scans,
-                                  target_rounds=target_rounds, progress=progress)
+                                  target_rounds=target_rounds, engine=eng)
         if p + 1 < n_pass:
             for j in range(n):
                 if not trusted[j]:
@@ -714,6 +734,20 @@ def align_scans(scan_pixels: np.ndarray, ref_pixels: np.ndarray, size, load: Cal
             if trusted.any() and noise.sigma_px > 0:
                 noise = _fused_noise(noise, flow_px)
     return AlignResult(history, cur, first, use_flow)
+
+
+def _tps_scan(put_map, cur, trusted, ref_pixels, size, noise, tps_regularisation, tps_stride, extra, local_radius,
+              j):
+    """Scan ``j``'s landmark TPS map (stored with ``put_map``); raises :class:`TPSFailure`."""
+    lam = tps_regularisation + (noise.landmark_regularisation() if trusted[j] else 0.0)
+    try:
+        m = tps_map(cur[j], ref_pixels, size, regularisation=lam, stride=tps_stride, extra=extra.get(j))
+        if local_radius and trusted[j] and noise.tps_regularisation > 0 and extra.get(j) is None:
+            resid = cur[j] - map_points(m, ref_pixels)
+            m = m + noise.anchor_strength * local_residual(ref_pixels, resid, size, radius=local_radius)
+    except (ValueError, np.linalg.LinAlgError) as exc:
+        raise TPSFailure(j, exc) from None
+    put_map(j, m)
 
 
 def _detail(lum: np.ndarray, valid: np.ndarray, sigma: float) -> np.ndarray:

@@ -95,7 +95,7 @@ def _stage(name: str, timings: dict):
 
 
 def build(scans, out, config: BuildConfig | None = None, *, attributes=None, progress: bool = False,
-          rasteriser=None) -> BuildResult:
+          rasteriser=None, engine=None) -> BuildResult:
     """Build a morphable model from textured scans (landmarked, or given landmarks by
     functional maps).
 
@@ -114,6 +114,11 @@ def build(scans, out, config: BuildConfig | None = None, *, attributes=None, pro
     progress : bool
         Show a progress bar per stage.
     rasteriser : mmbuild.uv.rasterise.UVRasteriser, optional
+        Used in this process (a cluster's workers make their own).
+    engine : mmbuild.engine.LocalEngine or DaskEngine, optional
+        Where the per-scan work runs (:func:`mmbuild.engine.start_engine`, which takes the
+        progress bar for the tasks); default: here. On a cluster the workers must see the
+        scans and ``out``.
 
     Returns
     -------
@@ -125,8 +130,9 @@ def build(scans, out, config: BuildConfig | None = None, *, attributes=None, pro
     paths.cache.mkdir(parents=True, exist_ok=True)
     remove_stale_temporaries(paths.out)
     save_text(paths.config_file, cfg.to_toml())
-    ctx = StageContext(cfg=cfg, paths=paths, layout=reference_layout(cfg.uv.projection),
-                              faults=FaultLog(paths.out), bar=progress_bars(progress), rasteriser=rasteriser)
+    bar = progress_bars(progress)
+    ctx = StageContext(cfg=cfg, paths=paths, layout=reference_layout(cfg.uv.projection), faults=FaultLog(paths.out),
+                       bar=bar, rasteriser=rasteriser, engine=engine)
     timings = {}
     with _stage("correspond", timings):
         transferred, skip = correspond_stage(ctx, scan_list)

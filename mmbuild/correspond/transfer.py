@@ -378,7 +378,7 @@ def transfer_landmarks(reference: TexturedMesh, scans: list, *, k: int = 30, k_b
 
 def transfer_to_each(reference: TexturedMesh, items: list, load, *, k: int = 30, mode: str = "pairwise",
                      orthonormal: bool = False, refine: bool = True, extrinsic: bool = False, cache_dir=None,
-                     progress=None, on_fault=None) -> list:
+                     progress=None, engine=None, on_fault=None) -> list:
     """:func:`transfer_landmarks` from ``reference`` to a collection of scans, one bad scan
     recorded and skipped.
 
@@ -387,8 +387,8 @@ def transfer_to_each(reference: TexturedMesh, items: list, load, *, k: int = 30,
     reference : TexturedMesh
         With ``landmarks``.
     items : list
-        One entry per scan (any object: a path, a scan record); ``load(item)`` returns its
-        checked :class:`TexturedMesh`.
+        One entry per scan (any picklable object: a path, a scan record); ``load(item)``
+        returns its checked :class:`TexturedMesh`.
     load : callable
     k, mode, orthonormal, refine, extrinsic
         As :func:`transfer_landmarks` (``mode="groupwise"`` maps the whole collection at once).
@@ -396,6 +396,9 @@ def transfer_to_each(reference: TexturedMesh, items: list, load, *, k: int = 30,
         Eigenbasis cache of :func:`spectrum`.
     progress : callable, optional
         ``progress(iterable, desc=...)`` (a progress bar), or ``None``.
+    engine : mmbuild.engine.LocalEngine or DaskEngine, optional
+        Where the per-scan work runs (pairwise: a task per scan, loading, spectrum and map;
+        groupwise: a task per spectrum, then the maps here).
     on_fault : callable, optional
         ``on_fault(item, exc)`` for a scan that cannot be loaded or mapped (one of
         :data:`mmbuild.errors.SCAN_FAULTS`); without it the error is raised.
@@ -405,9 +408,11 @@ def transfer_to_each(reference: TexturedMesh, items: list, load, *, k: int = 30,
     list of (item, LandmarkTransfer)
         For the scans that succeeded, in order.
     """
-    from mmbuild.errors import SCAN_FAULTS
+    from functools import partial
 
-    bar = progress or (lambda it, **kw: it)
+    from mmbuild.engine import LocalEngine
+
+    eng = engine or LocalEngine(progress)
 
     def fault(item, exc):
         if on_fault is None:
@@ -415,26 +420,35 @@ def transfer_to_each(reference: TexturedMesh, items: list, load, *, k: int = 30,
         on_fault(item, exc)
 
     ref_spec = spectrum(reference, cache_dir=cache_dir)
-    meshes, specs, ok = [], [], []
-    for item in bar(items, desc="correspond: spectra"):
-        try:
-            m = load(item)
-            specs.append(spectrum(m, cache_dir=cache_dir))
-            meshes.append(m)
-            ok.append(item)
-        except SCAN_FAULTS as exc:
-            fault(item, exc)
-    if not ok:
-        return []
     if mode == "groupwise":
-        transfers = transfer_landmarks(reference, meshes, k=k, mode="groupwise", orthonormal=orthonormal,
-                                       refine=refine, extrinsic=extrinsic, spectra=[ref_spec] + specs)
-        return list(zip(ok, transfers))
+        loaded = eng.try_map(partial(_load_with_spectrum, load, cache_dir), items, desc="correspond: spectra")
+        ok = []
+        for item, out in zip(items, loaded):
+            if out.ok:
+                ok.append((item, *out.value))
+            else:
+                fault(item, out.error)
+        if not ok:
+            return []
+        transfers = transfer_landmarks(reference, [m for _, m, _ in ok], k=k, mode="groupwise",
+                                       orthonormal=orthonormal, refine=refine, extrinsic=extrinsic,
+                                       spectra=[ref_spec] + [sp for _, _, sp in ok])
+        return [(item, tr) for (item, _, _), tr in zip(ok, transfers)]
+    step = partial(_transfer_one, reference, ref_spec, load, cache_dir, k, refine, extrinsic)
     done = []
-    for item, m, sp in bar(list(zip(ok, meshes, specs)), desc="correspond: maps"):
-        try:
-            done += [(item, transfer_landmarks(reference, [m], k=k, refine=refine, extrinsic=extrinsic,
-                                               spectra=[ref_spec, sp])[0])]
-        except SCAN_FAULTS as exc:
-            fault(item, exc)
+    for item, out in zip(items, eng.try_map(step, items, desc="correspond: maps")):
+        if out.ok:
+            done.append((item, out.value))
+        else:
+            fault(item, out.error)
     return done
+
+
+def _load_with_spectrum(load, cache_dir, item):
+    m = load(item)
+    return m, spectrum(m, cache_dir=cache_dir)
+
+
+def _transfer_one(reference, ref_spec, load, cache_dir, k, refine, extrinsic, item):
+    m, sp = _load_with_spectrum(load, cache_dir, item)
+    return transfer_landmarks(reference, [m], k=k, refine=refine, extrinsic=extrinsic, spectra=[ref_spec, sp])[0]

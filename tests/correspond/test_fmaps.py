@@ -12,8 +12,8 @@ from scipy.spatial import Delaunay
 from sklearn.neighbors import KDTree
 
 from mmbuild.correspond import fmaps as fm
-from mmbuild.correspond.fmaps import pointmaps
 from mmbuild.correspond.descriptors import hks, wks
+from mmbuild.correspond.fmaps import pointmaps
 from mmbuild.errors import InputError
 from mmbuild.geometry.laplacian import eigenbasis
 

@@ -182,7 +182,8 @@ def test_cli_build_with_feature_matches_from_files(tmp_path, caplog):
         if i == 0:
             save_landmarks(scans / "e0.ljson", f.mesh.landmarks)
     with caplog.at_level(logging.INFO, logger="mmbuild.build"):
-        rc = main(["build", str(scans), "-o", str(tmp_path / "out"), "--size", "256", "--feature-matches"])
+        rc = main(["build", str(scans), "-o", str(tmp_path / "out"), "--size", "256", "--feature-matches",
+                   "--workers", "1"])
     assert rc == 0 and (tmp_path / "out" / "model.h5").is_file()
     assert not (tmp_path / "out" / "failed.json").exists()
     counts = [int(r.getMessage().split("->")[1].split()[0]) for r in caplog.records

@@ -241,7 +241,8 @@ def test_kill_9_at_each_stage_then_resume_gives_the_uninterrupted_model(tmp_path
         save_mesh_obj(scans / f"s{i}.obj", face, landmarks=i < 3)  # s3 gets landmarks from functional maps
     config = tmp_path / "build.toml"
     config.write_text("[uv]\nsize = 128\n[template]\nspacing = 2.0\n[flow]\nrounds = 1\n")
-    cmd = [sys.executable, "-m", "mmbuild", "-v", "build", str(scans), "--config", str(config), "-q", "-o"]
+    cmd = [sys.executable, "-m", "mmbuild", "-v", "build", str(scans), "--config", str(config), "--workers", "1", "-q",
+           "-o"]
 
     def model(out):
         with np.load(out / "model.npz", allow_pickle=False) as z:

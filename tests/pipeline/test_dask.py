@@ -1,0 +1,158 @@
+"""The build on real Dask clusters: a LocalCluster of 2 worker processes, a scheduler and two
+workers started from the command line, and a cluster that loses a worker mid-build. Each must
+build the model the in-process build makes."""
+
+import json
+import logging
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+
+from mmbuild.build import BuildConfig, build
+from mmbuild.datasets.folders import write_synthetic
+from mmbuild.engine import DaskEngine, LocalEngine, start_engine
+from mmbuild.io.scans import discover_scans
+
+distributed = pytest.importorskip("distributed")
+
+CFG = BuildConfig.from_dict({"uv.size": 128, "template.spacing": 2.0, "flow.rounds": 1})
+
+
+@pytest.fixture(scope="module")
+def scans(tmp_path_factory):
+    folder = tmp_path_factory.mktemp("dask") / "scans"
+    write_synthetic(folder, n=5, n_vertices=3000, seed=4, quiet=True)
+    return folder
+
+
+@pytest.fixture(scope="module")
+def in_process(scans, tmp_path_factory):
+    """The in-process build and its output folder."""
+    out = tmp_path_factory.mktemp("one") / "out"
+    return build(discover_scans(scans), out, CFG), out
+
+
+def _assert_same_model(a, b):
+    assert a.names == b.names
+    np.testing.assert_array_equal(a.present, b.present)
+    np.testing.assert_allclose(a.shapes, b.shapes, atol=1e-6, equal_nan=True)
+    np.testing.assert_allclose(a.colors, b.colors, atol=1e-6, equal_nan=True)
+    ca, cb = a.model.shape_components, b.model.shape_components
+    assert ca.shape == cb.shape
+    for x, y in zip(ca, cb):  # the same components up to sign
+        cos = abs(float(np.sum(x * y))) / (np.linalg.norm(x) * np.linalg.norm(y))
+        assert cos > 1 - 1e-6
+    np.testing.assert_allclose(a.model.shape_variances, b.model.shape_variances, rtol=1e-6)
+
+
+def _model_arrays(folder):
+    with np.load(folder / "model.npz", allow_pickle=False) as z:
+        return {k: z[k] for k in z.files}
+
+
+def test_engine_sums_as_a_tree_and_keeps_item_order():
+    eng = start_engine(workers=2)
+    try:
+        assert isinstance(eng, DaskEngine) and eng.workers == 2
+        parts = eng.total(lambda i: (np.full(3, float(i)), i), range(7))
+        np.testing.assert_array_equal(parts[0], np.full(3, 21.0))
+        assert parts[1] == 21
+        assert eng.map(lambda i: i * i, range(6)) == [0, 1, 4, 9, 16, 25]
+        def fails_at_two(i):  # a local function travels by value to the workers
+            if i == 2:
+                raise ValueError("two")
+            return i
+
+        out = eng.try_map(fails_at_two, range(4))
+        assert [o.ok for o in out] == [True, True, False, True]
+        assert str(out[2].error) == "two"
+    finally:
+        eng.close()
+    assert isinstance(start_engine(workers=1), LocalEngine)
+
+
+def test_a_local_cluster_builds_the_model_of_one_process(scans, in_process, tmp_path):
+    eng = start_engine(workers=2)
+    try:
+        res = build(discover_scans(scans), tmp_path / "out", CFG, engine=eng)
+    finally:
+        eng.close()
+    _assert_same_model(in_process[0], res)
+    assert not res.failed
+
+
+def test_a_build_through_a_scheduler_started_from_the_command_line(scans, in_process, tmp_path):
+    sched_file = tmp_path / "scheduler.json"
+    env = dict(os.environ, PYTHONUNBUFFERED="1")
+    procs = [subprocess.Popen([sys.executable, "-m", "distributed.cli.dask_scheduler", "--scheduler-file",
+                               str(sched_file), "--port", "0", "--dashboard-address", ":0"],
+                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=env)]
+    try:
+        for _ in range(600):
+            if sched_file.exists() and sched_file.stat().st_size > 0:
+                break
+            time.sleep(0.1)
+        address = json.loads(sched_file.read_text())["address"]
+        for _ in range(2):
+            procs.append(subprocess.Popen([sys.executable, "-m", "distributed.cli.dask_worker", address,
+                                           "--nthreads", "1", "--nworkers", "1", "--no-dashboard"],
+                                          stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=env))
+        with distributed.Client(address, timeout="60s") as c:
+            c.wait_for_workers(2, timeout=120)
+        config = tmp_path / "build.toml"
+        config.write_text("[uv]\nsize = 128\n[template]\nspacing = 2.0\n[flow]\nrounds = 1\n")
+        run = subprocess.run([sys.executable, "-m", "mmbuild", "build", str(scans), "-o", str(tmp_path / "out"),
+                              "--config", str(config), "--scheduler", address, "-q"],
+                             capture_output=True, text=True, timeout=600)
+        assert run.returncode == 0, run.stderr
+        assert "dashboard" in run.stdout
+    finally:
+        for p in procs[::-1]:
+            p.terminate()
+        for p in procs:
+            try:
+                p.wait(timeout=30)
+            except subprocess.TimeoutExpired:
+                p.kill()
+    ours, ref = _model_arrays(tmp_path / "out"), _model_arrays(in_process[1])
+    np.testing.assert_allclose(ours["mean_shape"], ref["mean_shape"], atol=1e-6)
+    np.testing.assert_allclose(np.abs(np.einsum("kvd,kvd->k", ours["shape_components"], ref["shape_components"])),
+                               1.0, atol=1e-6)
+
+
+class _KillAtStage(logging.Handler):
+    """Kills one worker process (SIGKILL) when the build logs the start of ``stage``."""
+
+    def __init__(self, stage, pid):
+        super().__init__(logging.INFO)
+        self.stage, self.pid, self.killed = stage, pid, False
+
+    def emit(self, record):
+        if not self.killed and record.getMessage() == f"stage {self.stage}":
+            os.kill(self.pid, signal.SIGKILL)
+            self.killed = True
+
+
+def test_a_worker_lost_mid_build_changes_nothing(scans, in_process, tmp_path):
+    eng = start_engine(workers=2)
+    log = logging.getLogger("mmbuild.build")
+    try:
+        pids = sorted(eng.client.run(os.getpid).values())
+        handler = _KillAtStage("align", pids[0])
+        log.addHandler(handler)
+        old = log.level
+        log.setLevel(logging.INFO)
+        try:
+            res = build(discover_scans(scans), tmp_path / "out", CFG, engine=eng)
+        finally:
+            log.removeHandler(handler)
+            log.setLevel(old)
+        assert handler.killed
+    finally:
+        eng.close()
+    _assert_same_model(in_process[0], res)
