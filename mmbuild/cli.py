@@ -173,7 +173,9 @@ def _report_build(res, out: Path) -> None:
     m = res.model
     print(f"model: {len(res.names)} scans, template {res.template.n_vertices} vertices / "
           f"{len(res.template.faces)} faces, {m.shape_components.shape[0]} shape and "
-          f"{m.color_components.shape[0]} colour components -> {out / 'model.h5'}")
+          f"{m.color_components.shape[0]} colour components"
+          + (f", {m.n_expression_components} expression components" if m.has_expression else "")
+          + f" -> {out / 'model.h5'}")
     print("stages: " + ", ".join(f"{k} {v:.1f} s" for k, v in res.timings.items()) +
           f"; peak memory {res.peak_memory_mb:.0f} MB")
     if res.failed:

@@ -145,7 +145,7 @@ def build(scans, out, config: BuildConfig | None = None, *, attributes=None, pro
     with _stage("resample", timings):
         registered = resample_stage(ctx, alignment, template)
     with _stage("model", timings):
-        model, registered = model_stage(ctx, registered)
+        model, registered = model_stage(ctx, registered, scan_list)
     with _stage("export", timings):
         export_stage(ctx, model, registered)
     ctx.faults.write()

@@ -200,8 +200,10 @@ def save_statismo(path, model: Model, *, metadata: dict | None = None) -> Path:
             catalog = f.create_group("catalog")
             for entry, kind, where in (("MorphableModel", "CUSTOM_MODEL", "/"),
                                        ("MorphableModel.shape", "POLYGON_MESH_MODEL", "/shape"),
-                                       ("MorphableModel.color", "POLYGON_MESH_DATA_MODEL", "/color")):
-                if entry.endswith("color") and not model.has_color:
+                                       ("MorphableModel.color", "POLYGON_MESH_DATA_MODEL", "/color"),
+                                       ("MorphableModel.expression", "POLYGON_MESH_MODEL", "/expression")):
+                if (entry.endswith("color") and not model.has_color) or \
+                        (entry.endswith("expression") and not model.has_expression):
                     continue
                 g = catalog.create_group(entry)
                 _write_string(g, "modelType", kind)
@@ -226,6 +228,16 @@ def save_statismo(path, model: Model, *, metadata: dict | None = None) -> Path:
                             representer=_COLOR_REPRESENTER,
                             builder_parameters=params(model.color_noise_variance, kc),
                             data_info=info, build_time=build_time, colorspace="RGB")
+            if model.has_expression:  # the Basel Face Model 2017 layout: offsets added to the shape
+                ke = model.n_expression_components
+                _write_part(f.create_group("expression"),
+                            mean=model.expression_mean.reshape(3 * n),
+                            basis=model.expression_components.reshape(ke, 3 * n).T,
+                            variances=model.expression_variances, noise=model.expression_noise_variance,
+                            points=model.mean_shape, cells=model.faces,
+                            representer=_SHAPE_REPRESENTER,
+                            builder_parameters=params(model.expression_noise_variance, ke),
+                            data_info=info, build_time=build_time, colorspace=None)
 
             meta = f.create_group("metadata")
             ours = meta.create_group("mmbuild")
@@ -241,8 +253,8 @@ def save_statismo(path, model: Model, *, metadata: dict | None = None) -> Path:
                 entries = [{"id": f"landmark-{i:02d}", "coordinates": [float(c) for c in p]}
                            for i, p in enumerate(pts)]
                 _write_string(landmarks, "json", json.dumps(entries))
-    log.info("save_statismo: wrote %s (%d vertices, %d shape / %d colour components)",
-             path, n, model.n_shape_components, model.n_color_components)
+    log.info("save_statismo: wrote %s (%d vertices, %d shape / %d colour / %d expression components)",
+             path, n, model.n_shape_components, model.n_color_components, model.n_expression_components)
     return path
 
 
@@ -300,8 +312,8 @@ def load_statismo(path) -> Model:
     """Read a model written by :func:`save_statismo`, a Basel Face Model file, or a plain
     statismo shape model (``/model`` and ``/representer`` at the root).
 
-    Values come back at float32 precision (as stored). An ``/expression`` part, if any, is
-    ignored. Landmark vertex ids and the alignment mode are read from ``/metadata/mmbuild``
+    Values come back at float32 precision (as stored). An ``/expression`` part (Basel Face
+    Model 2017) becomes the model's expression part. Landmark vertex ids and the alignment mode are read from ``/metadata/mmbuild``
     when present (otherwise: no landmarks, alignment "similarity").
 
     Parameters
@@ -343,8 +355,12 @@ def load_statismo(path) -> Model:
             kwargs = dict(mean_color=cmean.reshape(n, 3),
                           color_components=cbasis.T.reshape(-1, n, 3),
                           color_variances=cvar, color_noise_variance=cnoise)
-        if "expression" in f:
-            log.info("%s: ignoring the /expression model", path)
+        if "expression" in f and shape_group is not f:
+            emean, ebasis, evar, enoise, epoints, _ = _read_part(path, f, f["expression"], "expression")
+            if epoints.shape[0] != n:
+                raise InputError(path, f"/expression has {epoints.shape[0]} points but /shape has {n}")
+            kwargs.update(expression_mean=emean.reshape(n, 3), expression_components=ebasis.T.reshape(-1, n, 3),
+                          expression_variances=evar, expression_noise_variance=enoise)
         landmarks, alignment = None, "similarity"
         ours = f.get("metadata/mmbuild")
         if ours is not None:
@@ -394,6 +410,10 @@ def save_model_npz(path, model: Model) -> Path:
         landmark_indices=(model.landmark_indices if model.landmark_indices is not None
                           else np.zeros(0, np.int64)),
         alignment=np.array(model.alignment),
+        has_expression=np.array(model.has_expression),
+        expression_mean=model.expression_mean if model.has_expression else np.zeros((0, 3)),
+        expression_components=model.expression_components, expression_variances=model.expression_variances,
+        expression_noise_variance=np.array(model.expression_noise_variance),
     )
     with atomic_path(path) as tmp:
         with open(tmp, "xb") as fh:
@@ -438,6 +458,11 @@ def load_model_npz(path) -> Model:
                 landmark_indices=data["landmark_indices"] if bool(data["has_landmarks"][()]) else None,
                 alignment=str(data["alignment"][()]),
             )
+            if "has_expression" in data.files and bool(data["has_expression"][()]):
+                kwargs.update(expression_mean=data["expression_mean"],
+                              expression_components=data["expression_components"],
+                              expression_variances=data["expression_variances"],
+                              expression_noise_variance=float(data["expression_noise_variance"][()]))
         except KeyError as e:
             raise InputError(path, f"missing entry {e.args[0]!r}") from None
     try:

@@ -44,7 +44,7 @@ from mmbuild.mesh import TexturedMesh
 from mmbuild.model.pca import pca
 from mmbuild.model.procrustes import _ALIGNMENTS, _check_shapes_and_mask, generalised_procrustes
 
-__all__ = ['Projection', 'Sample', 'Model', 'build_model']
+__all__ = ['Projection', 'Sample', 'Model', 'build_model', 'add_expression_model']
 
 log = logging.getLogger(__name__)
 
@@ -121,6 +121,13 @@ class Model:
         Template landmarks as vertex ids.
     alignment : {"similarity", "rigid", "none"}
         How training shapes were aligned; :meth:`project` aligns the same way.
+    expression_mean : (n, 3) float64 or None
+        Mean expression offset (zero for mmbuild's models, whose expression part is built
+        from offsets to each subject's neutral scan); None without an expression part.
+    expression_components : (k_e, n, 3) float64
+        Expression offsets (orthonormal when flattened); empty without an expression part.
+    expression_variances : (k_e,) float64
+    expression_noise_variance : float
     """
 
     mean_shape: np.ndarray
@@ -134,6 +141,10 @@ class Model:
     color_noise_variance: float = 0.0
     landmark_indices: np.ndarray | None = None
     alignment: str = "similarity"
+    expression_mean: np.ndarray | None = None
+    expression_components: np.ndarray | None = None
+    expression_variances: np.ndarray | None = None
+    expression_noise_variance: float = 0.0
 
     def __post_init__(self):
         set_ = lambda k, v: object.__setattr__(self, k, v)  # noqa: E731
@@ -184,10 +195,13 @@ class Model:
             lm = lm.astype(np.int64, copy=False)
             if lm.size and (lm.min() < 0 or lm.max() >= n):
                 raise InputError("landmark_indices", f"must be vertex ids in 0..{n - 1}")
+        emean, ecomps, evar = _check_expression(self.expression_mean, self.expression_components,
+                                                self.expression_variances, n)
         if self.alignment not in _ALIGNMENTS:
             raise InputError("alignment", f"must be one of {_ALIGNMENTS}, got {self.alignment!r}")
         for name, value in (("shape_noise_variance", self.shape_noise_variance),
-                            ("color_noise_variance", self.color_noise_variance)):
+                            ("color_noise_variance", self.color_noise_variance),
+                            ("expression_noise_variance", self.expression_noise_variance)):
             if not (np.isfinite(value) and value >= 0):
                 raise InputError(name, f"must be finite and non-negative, got {value!r}")
             set_(name, float(value))
@@ -199,6 +213,9 @@ class Model:
         set_("color_components", _readonly(ccomps))
         set_("color_variances", _readonly(cvar))
         set_("landmark_indices", None if lm is None else _readonly(lm))
+        set_("expression_mean", None if emean is None else _readonly(emean))
+        set_("expression_components", _readonly(ecomps))
+        set_("expression_variances", _readonly(evar))
 
     # ---- sizes ------------------------------------------------------------------------
     @property
@@ -216,6 +233,19 @@ class Model:
     @property
     def has_color(self) -> bool:
         return self.mean_color is not None
+
+    @property
+    def has_expression(self) -> bool:
+        return self.expression_mean is not None
+
+    @property
+    def n_expression_components(self) -> int:
+        return int(self.expression_components.shape[0])
+
+    @property
+    def expression_std(self) -> np.ndarray:
+        """(k_e,) standard deviations of the expression components."""
+        return np.sqrt(self.expression_variances)
 
     @property
     def shape_std(self) -> np.ndarray:
@@ -241,15 +271,19 @@ class Model:
         out[: c.shape[0]] = c
         return out * std if normalized else out
 
-    def instance(self, alpha=None, beta=None, *, normalized: bool = True):
+    def instance(self, alpha=None, beta=None, gamma=None, *, normalized: bool = True):
         """Synthesise a face.
 
         Parameters
         ----------
         alpha : (<= k_s,) float64, optional
-            Shape coefficients; missing trailing ones are 0. Default: the mean.
+            Shape (identity) coefficients; missing trailing ones are 0. Default: the mean.
         beta : (<= k_c,) float64, optional
             Colour coefficients.
+        gamma : (<= k_e,) float64, optional
+            Expression coefficients (models with an expression part): the vertices get
+            ``expression_mean + sum_j gamma_j E_j`` added (``gamma = 0``: the identity
+            instance for mmbuild's models, whose expression mean is zero).
         normalized : bool
             Coefficients are in standard deviations (True) or in input units along the
             unit-norm components (False).
@@ -262,6 +296,11 @@ class Model:
         """
         a = self._coefficients(alpha, self.n_shape_components, self.shape_std, normalized, "alpha")
         verts = self.mean_shape + np.tensordot(a, self.shape_components, axes=1)
+        if self.has_expression:
+            g = self._coefficients(gamma, self.n_expression_components, self.expression_std, normalized, "gamma")
+            verts = verts + self.expression_mean + np.tensordot(g, self.expression_components, axes=1)
+        elif gamma is not None and np.asarray(gamma).size:
+            raise InputError("gamma", "the model has no expression part")
         if not self.has_color:
             if beta is not None and np.asarray(beta).size:
                 raise InputError("beta", "the model has no colour part")
@@ -270,10 +309,10 @@ class Model:
         colors = self.mean_color + np.tensordot(b, self.color_components, axes=1)
         return verts, colors
 
-    def instance_mesh(self, alpha=None, beta=None, *, normalized: bool = True,
+    def instance_mesh(self, alpha=None, beta=None, gamma=None, *, normalized: bool = True,
                       name: str = "instance") -> TexturedMesh:
         """:meth:`instance` as a :class:`TexturedMesh` (colours clipped to [0, 1], float32)."""
-        v, c = self.instance(alpha, beta, normalized=normalized)
+        v, c = self.instance(alpha, beta, gamma, normalized=normalized)
         vc = None if c is None else np.clip(c, 0.0, 1.0).astype(np.float32)
         lm = None if self.landmark_indices is None else v[self.landmark_indices]
         return TexturedMesh(vertices=v, faces=np.array(self.faces), vertex_colors=vc,
@@ -408,6 +447,26 @@ class Model:
 # Building
 # --------------------------------------------------------------------------------------
 
+def _check_expression(mean, comps, var, n: int):
+    """Validated expression part: ``(mean (n, 3) or None, comps (k, n, 3), var (k,))``."""
+    if mean is None:
+        if comps is not None and np.asarray(comps).size:
+            raise InputError("expression_components", "given without expression_mean")
+        return None, np.zeros((0, n, 3)), np.zeros(0)
+    mean = np.asarray(mean, dtype=np.float64)
+    if mean.shape != (n, 3):
+        raise InputError("expression_mean", f"must have shape ({n}, 3), got {mean.shape}")
+    comps = np.zeros((0, n, 3)) if comps is None else np.asarray(comps, dtype=np.float64)
+    if comps.ndim != 3 or comps.shape[1:] != (n, 3):
+        raise InputError("expression_components", f"must have shape (k, {n}, 3), got {comps.shape}")
+    var = np.zeros(0) if var is None else np.asarray(var, dtype=np.float64)
+    if var.shape != (comps.shape[0],):
+        raise InputError("expression_variances", f"must have shape ({comps.shape[0]},), got {var.shape}")
+    if not (np.isfinite(var).all() and (var >= 0).all()):
+        raise InputError("expression_variances", "must be finite and non-negative")
+    return mean, comps, var
+
+
 def build_model(shapes: np.ndarray, colors: np.ndarray | None, faces: np.ndarray, *,
                 mask: np.ndarray | None = None, gpa: str | None = "similarity",
                 variance_fraction: float = 0.99, n_components: int | None = None,
@@ -509,3 +568,80 @@ def build_model(shapes: np.ndarray, colors: np.ndarray | None, faces: np.ndarray
                  landmark_indices=landmark_indices,
                  alignment=mode,
                  **kwargs)
+
+
+def add_expression_model(model: Model, shapes: np.ndarray, neutral_of, *, mask: np.ndarray | None = None,
+                         variance_fraction: float = 0.99, n_components: int | None = None) -> Model:
+    """The model with an expression part: PCA of each expression scan's offset from its
+    subject's neutral scan (the Basel Face Model 2017 layout).
+
+    Each scan is aligned to the identity model (:meth:`Model.project` with its alignment);
+    the offsets ``aligned(expression) - aligned(neutral)`` (on vertices present in both) are
+    analysed about zero (:func:`mmbuild.model.pca.pca` with ``center=False``), so the
+    expression mean is zero and ``gamma = 0`` gives the identity instance.
+
+    Parameters
+    ----------
+    model : Model
+        The identity model (built from the neutral scans).
+    shapes : (N, n, 3) float64
+        Registered scans (any frame).
+    neutral_of : (N,) int
+        For each scan, the index in ``shapes`` of its subject's neutral scan, or -1 (a neutral
+        scan, or a subject without one).
+    mask : (N, n) bool, optional
+        Present vertices.
+    variance_fraction, n_components
+        As :func:`build_model`.
+
+    Returns
+    -------
+    Model
+        ``model`` with ``expression_mean`` (zeros), ``expression_components``,
+        ``expression_variances`` and ``expression_noise_variance``.
+
+    Raises
+    ------
+    InputError
+        Without any expression scan whose neutral is given, or on bad shapes.
+    """
+    import dataclasses
+
+    X, M = _check_shapes_and_mask(shapes, mask)
+    N, n, _ = X.shape
+    if n != model.n_vertices:
+        raise InputError("shapes", f"must have the model's {model.n_vertices} vertices, got {n}")
+    nb = np.asarray(neutral_of)
+    if nb.shape != (N,) or not np.issubdtype(nb.dtype, np.integer) or (nb >= N).any() or (nb < -1).any():
+        raise InputError("neutral_of", f"must be ({N},) integers in -1..{N - 1}, got {nb.shape} {nb.dtype}")
+    pairs = [(i, int(j)) for i, j in enumerate(nb) if j >= 0 and j != i]
+    if not pairs:
+        raise InputError("neutral_of", "no expression scan has a neutral scan of its subject")
+
+    def aligned(i):
+        T = model.project(np.nan_to_num(X[i]), mask=M[i], align=True).to_model
+        return T.apply(X[i])
+
+    cache = {}
+    offsets = np.zeros((len(pairs), n, 3))
+    present = np.zeros((len(pairs), n), bool)
+    for r, (i, j) in enumerate(pairs):
+        for k in (i, j):
+            if k not in cache:
+                cache[k] = aligned(k)
+        present[r] = M[i] & M[j]
+        offsets[r] = np.where(present[r][:, None], cache[i] - cache[j], 0.0)
+    keep = present.any(axis=0)
+    if not keep.all():  # a vertex no pair covers has no expression offset: zero there
+        log.warning("add_expression_model: %d vertices are in no expression/neutral pair", int((~keep).sum()))
+        offsets[:, ~keep] = 0.0
+        present[:, ~keep] = True
+    D_mask = None if present.all() else np.repeat(present, 3, axis=1)
+    res = pca(offsets.reshape(len(pairs), 3 * n), mask=D_mask, n_components=n_components,
+              variance_fraction=variance_fraction, center=False)
+    log.info("add_expression_model: %d expression components from %d expression scans",
+             res.n_components, len(pairs))
+    return dataclasses.replace(model, expression_mean=np.zeros((n, 3)),
+                               expression_components=res.components.reshape(-1, n, 3),
+                               expression_variances=res.variances,
+                               expression_noise_variance=res.noise_variance)

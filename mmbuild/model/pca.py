@@ -147,7 +147,7 @@ def _impute_rows(Xc, V, VtV, B, rows) -> float:
 
 def pca(data: np.ndarray, *, mask: np.ndarray | None = None, n_components: int | None = None,
         variance_fraction: float = 0.99, impute_rank: int | None = None, max_iter: int = 200,
-        tol: float = 1e-7) -> PCAResult:
+        tol: float = 1e-7, center: bool = True) -> PCAResult:
     """Principal component analysis, with missing entries handled by iterative SVD imputation.
 
     Without missing entries this is plain PCA of ``data``. With a ``mask``, missing entries
@@ -192,6 +192,10 @@ def pca(data: np.ndarray, *, mask: np.ndarray | None = None, n_components: int |
         Maximum imputation iterations (0: mean imputation only).
     tol : float
         Relative convergence threshold of the imputation.
+    center : bool
+        Subtract the mean (PCA of the covariance). ``False``: the components of the second
+        moment about zero (``mean`` is zero, divisor ``N``), for data whose natural origin is
+        zero, such as expression offsets from a neutral face.
 
     Returns
     -------
@@ -231,10 +235,13 @@ def pca(data: np.ndarray, *, mask: np.ndarray | None = None, n_components: int |
             j = int(np.flatnonzero(~M.any(axis=0))[0])
             raise InputError("mask", f"{int((~M.any(axis=0)).sum())} columns have no present entry "
                                      f"(first: column {j}); they cannot be estimated")
-    k_max = min(N - 1, D)
+    k_max = min(N - 1, D) if center else min(N, D)
 
     # Centred working copy (one buffer of N x D).
-    if M is None:
+    if not center:
+        mean = np.zeros(D)
+        Xc = X.copy() if M is None else np.where(M, X, 0.0)  # missing entries start at 0
+    elif M is None:
         mean = X.mean(axis=0)
         Xc = X - mean
     else:
@@ -271,9 +278,10 @@ def pca(data: np.ndarray, *, mask: np.ndarray | None = None, n_components: int |
                 B = Xc @ V  # (N, k): V^T x_i over all entries, present and imputed
                 with _single_blas_thread():
                     sq_change = _impute_rows(Xc, V, VtV, B, rows)
-                shift = Xc.mean(axis=0)  # keep the working copy centred
-                Xc -= shift
-                mean += shift
+                if center:
+                    shift = Xc.mean(axis=0)  # keep the working copy centred
+                    Xc -= shift
+                    mean += shift
                 change = float(np.sqrt(sq_change / n_miss))
                 if change <= tol * scale:
                     converged = True
@@ -287,7 +295,7 @@ def pca(data: np.ndarray, *, mask: np.ndarray | None = None, n_components: int |
     k = _choose_k(lam, total_ss, n_components, variance_fraction, k_max)
     if n_components is not None and k < n_components:
         log.info("pca: %d components requested but the data have rank %d", n_components, k)
-    denom = max(N - 1, 1)
+    denom = max(N - 1, 1) if center else N
     if k > 0:
         if gram:  # right singular vectors, orthonormal up to eps * lam_max / lam_j
             Q = (Xc.T @ vecs[:, :k]) / np.sqrt(lam[:k])
