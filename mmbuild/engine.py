@@ -163,6 +163,22 @@ class DaskEngine:
             self._cluster.close()
 
 
+def _single_threaded_plugin():
+    """A worker plugin: one thread for OpenCV and BLAS in each worker process (a cluster's
+    parallelism is its processes; threads inside them would oversubscribe the cores)."""
+    from distributed.diagnostics.plugin import WorkerPlugin
+
+    class SingleThreaded(WorkerPlugin):
+        def setup(self, worker):
+            import cv2
+            from threadpoolctl import threadpool_limits
+
+            cv2.setNumThreads(1)
+            self._limits = threadpool_limits(limits=1)
+
+    return SingleThreaded()
+
+
 def start_engine(*, workers: int | None = None, scheduler: str | None = None,
                  progress: Callable | None = None):
     """An engine for ``workers`` single-threaded local worker processes, an existing cluster
@@ -197,8 +213,10 @@ def start_engine(*, workers: int | None = None, scheduler: str | None = None,
             raise InputError(scheduler, f"no Dask scheduler answers there ({exc})") from None
         engine = DaskEngine(client, progress=progress)
     else:
+        one = {k: "1" for k in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "LP_NUM_THREADS")}
         cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True, dashboard_address=":0",
-                               silence_logs=logging.WARNING)
+                               silence_logs=logging.WARNING, env=one)
         engine = DaskEngine(Client(cluster), progress=progress, own_cluster=cluster)
+        engine.client.register_plugin(_single_threaded_plugin(), name="mmbuild-single-threaded")
     log.info("Dask cluster with %d worker(s); dashboard %s", engine.workers, engine.dashboard_link)
     return engine
