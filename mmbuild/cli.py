@@ -367,6 +367,26 @@ def _cmd_transfer(args) -> int:
     return 0
 
 
+def _cmd_transfer_expression(args) -> int:
+    """Expression transfer: the source subject's expression on each destination neutral."""
+    from mmbuild.model.morph import transfer_expression
+    from mmbuild.uv.rasterise import UVRasteriser
+
+    neutral, expr = _load_registered(args.neutral), _load_registered(args.expression)
+    out = output_folder(args.output)
+    with UVRasteriser() as rast:
+        for p in args.dst:
+            dst = _load_registered(p)
+            if dst.n_vertices != neutral.n_vertices or expr.n_vertices != neutral.n_vertices:
+                raise InputError(p, "registered meshes of one build are needed (vertex counts differ)")
+            v = transfer_expression(neutral.vertices, expr.vertices, dst.vertices)
+            _write_result(out, f"{Path(p).stem}_with_{Path(args.expression).stem}", v, dst.faces,
+                          dst.vertex_colors, rast)
+    print(f"expression of {args.expression.name} (neutral {args.neutral.name}) on {len(args.dst)} mesh(es) -> {out} "
+          f"(.ply + shaded .png)")
+    return 0
+
+
 def _cmd_export(args) -> int:
     """A built model in another format."""
     import numpy as np
@@ -565,6 +585,13 @@ def build_parser() -> argparse.ArgumentParser:
     tr.add_argument("dst", type=Path, nargs="+", help="registered meshes that get them")
     tr.add_argument("-o", "--output", type=Path, required=True, help="output folder")
     tr.set_defaults(func=_cmd_transfer)
+
+    te = command("transfer-expression", "expression transfer: SRC's expression (EXPRESSION - NEUTRAL) on DST")
+    te.add_argument("neutral", type=Path, help="the source subject's neutral (registered mesh)")
+    te.add_argument("expression", type=Path, help="the source subject's expression (same build)")
+    te.add_argument("dst", type=Path, nargs="+", help="destination neutrals (same build)")
+    te.add_argument("-o", "--output", type=Path, required=True, help="output folder")
+    te.set_defaults(func=_cmd_transfer_expression)
 
     ex = command("export", "write a built model in another format (eos for eos-py's fitting)")
     ex.add_argument("model_dir", type=Path, help="a build output folder (model.h5, template.npz)")

@@ -1,5 +1,6 @@
 """Applications on registered meshes (Face2Face section 4, "Functional Faces" figures 3-6):
-shape and texture morphing / exaggeration, and texture transfer ("virtual make-up").
+shape and texture morphing / exaggeration, texture transfer ("virtual make-up") and
+expression transfer.
 
 Registered meshes share the template's topology, so vertex ``i`` of one is vertex ``i`` of
 the other: a morph is a per-vertex blend and a texture transfer a swap of colours.
@@ -10,8 +11,9 @@ from __future__ import annotations
 import numpy as np
 
 from mmbuild.errors import InputError
+from mmbuild.geometry.procrustes import procrustes
 
-__all__ = ["morph", "transfer_colors"]
+__all__ = ["morph", "transfer_colors", "transfer_expression"]
 
 
 def _pair(a, b, name_a: str, name_b: str) -> tuple[np.ndarray, np.ndarray]:
@@ -80,3 +82,34 @@ def transfer_colors(colors_src: np.ndarray, vertices_dst: np.ndarray) -> tuple[n
     """
     v, c = _pair(vertices_dst, colors_src, "vertices_dst", "colors_src")
     return v.copy(), c.copy()
+
+
+def transfer_expression(neutral_src: np.ndarray, expression_src: np.ndarray, neutral_dst: np.ndarray) -> np.ndarray:
+    """One subject's expression on another subject's neutral face (registered meshes).
+
+    The source expression scan is moved onto its neutral by rigid Procrustes; its offset
+    from the neutral, rotated into the destination's frame (the rigid fit of the source
+    neutral onto the destination neutral), is added to the destination neutral:
+    ``dst + R (T(expression) - neutral)``. The result does not depend on where either source
+    scan lies, and moves with the destination.
+
+    Parameters
+    ----------
+    neutral_src, expression_src : (n, 3) float64
+        The source subject's neutral and expression scans, registered (one template).
+    neutral_dst : (n, 3) float64
+        The destination subject's neutral scan (same template).
+
+    Returns
+    -------
+    (n, 3) float64
+        The destination with the source's expression.
+    """
+    a, e = _pair(neutral_src, expression_src, "neutral_src", "expression_src")
+    _, b = _pair(neutral_src, neutral_dst, "neutral_src", "neutral_dst")
+    ok = np.isfinite(a).all(1) & np.isfinite(e).all(1) & np.isfinite(b).all(1)
+    if ok.sum() < 3:
+        raise InputError("neutral_src", "fewer than 3 vertices are present in all three meshes")
+    offset = procrustes(e, a, scale=False, weights=ok).apply(e) - a
+    R = procrustes(a, b, scale=False, weights=ok).rotation
+    return b + np.nan_to_num(offset) @ R.T

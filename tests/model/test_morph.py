@@ -79,3 +79,53 @@ def test_morph_and_transfer_commands_write_meshes_and_renders(pair, tmp_path, ca
     np.testing.assert_allclose(t.vertex_colors, B.vertex_colors, atol=1 / 255)
     assert (tmp_path / "t" / "a_with_b.png").is_file()
     assert "morph" in capsys.readouterr().out
+
+
+def _rigid(rng, deg=25.0):
+    from mmbuild.datasets.synth.faces import _rotation
+
+    return _rotation(*np.deg2rad(rng.uniform(-deg, deg, 3))), rng.uniform(-50, 50, 3)
+
+
+def test_expression_transfer_ignores_the_source_pose_and_moves_with_the_destination():
+    from mmbuild.datasets.synth import EXPRESSION_NAMES, N_EXPRESSION
+    from mmbuild.model.morph import transfer_expression
+
+    rng = np.random.default_rng(9)
+    e = np.zeros(N_EXPRESSION)
+    e[EXPRESSION_NAMES.index("jaw_open")] = 1.0
+    from mmbuild.datasets.synth import evaluate
+
+    st = make_face(n_vertices=2000, seed=1).st  # one topology: every mesh samples these points
+    ia, ib = rng.standard_normal(10), rng.standard_normal(10)
+    na, ea = evaluate(st, identity=ia), evaluate(st, identity=ia, expression=e)  # subject a, jaw open
+    nb = evaluate(st, identity=ib)
+    out = transfer_expression(na, ea, nb)
+    # onto the source's own neutral: the source expression, moved onto that neutral
+    from mmbuild.geometry.procrustes import procrustes
+
+    np.testing.assert_allclose(transfer_expression(na, ea, na), procrustes(ea, na, scale=False).apply(ea), atol=1e-6)
+    # the source scans' poses do not matter
+    R, t = _rigid(rng)
+    R2, t2 = _rigid(rng)
+    np.testing.assert_allclose(transfer_expression(na @ R.T + t, ea @ R2.T + t2, nb), out, atol=1e-6)
+    # the result moves with the destination
+    R3, t3 = _rigid(rng)
+    np.testing.assert_allclose(transfer_expression(na, ea, nb @ R3.T + t3), out @ R3.T + t3, atol=1e-6)
+    # the jaw opens on the destination by the source's amount
+    chin = np.argmin(nb[:, 1])
+    assert np.linalg.norm(out - nb, axis=1)[chin] > 0.5 * np.linalg.norm(ea - na, axis=1)[chin]
+    with pytest.raises(InputError, match="neutral_dst"):
+        transfer_expression(na, ea, nb[:10])
+
+
+def test_transfer_expression_command_writes_meshes_and_renders(pair, tmp_path):
+    a, b, ca, cb = pair
+    for name, m, c in (("na", a, ca), ("ea", b, ca), ("nb", a.replace(vertices=a.vertices * 1.1), cb)):
+        save_mesh_ply(tmp_path / f"{name}.ply", m.vertices, m.faces, colors=c)
+    out = tmp_path / "x"
+    assert main(["transfer-expression", str(tmp_path / "na.ply"), str(tmp_path / "ea.ply"), str(tmp_path / "nb.ply"),
+                 "-o", str(out), "-q"]) == 0
+    got = load_mesh(out / "nb_with_ea.ply")
+    assert got.n_vertices == a.n_vertices and (out / "nb_with_ea.png").is_file()
+    np.testing.assert_allclose(got.vertex_colors, load_mesh(tmp_path / "nb.ply").vertex_colors, atol=1 / 255)
