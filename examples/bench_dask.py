@@ -74,6 +74,25 @@ def pca_cost(n_rows: int, dim: int) -> tuple[float, float]:
     return time.perf_counter() - t, max(_rss_mb() - before, 0.0) + data.nbytes / 2 ** 20
 
 
+def streamed_cost(n_rows: int, dim: int, rows_per_block: int = 50) -> tuple[float, float]:
+    """Seconds of :func:`mmbuild.model.streamed.pca_streamed` (in process) on ``(n_rows, dim)``
+    data with holes, and the memory bound of one of its tasks (two blocks + the subspace), MB."""
+    from mmbuild.model.streamed import RowStore, pca_streamed
+
+    rng = np.random.default_rng(0)
+    basis = rng.standard_normal((60, dim))
+    data = rng.standard_normal((n_rows, 60)) @ basis + 0.01 * rng.standard_normal((n_rows, dim))
+    mask = np.ones(data.shape, bool)
+    mask[::4, : dim // 10] = False
+    with tempfile.TemporaryDirectory() as tmp:
+        store = RowStore.write(tmp, data, mask, rows_per_block=rows_per_block)
+        del data
+        t = time.perf_counter()
+        res = pca_streamed(store, variance_fraction=0.99)
+        sec = time.perf_counter() - t
+    return sec, (2 * rows_per_block * dim + dim * res.n_components) * 8 / 2 ** 20
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--scans", type=int, default=200)
@@ -116,13 +135,16 @@ def main(argv=None):
               f"cache {big['cache_mb_per_scan']:.1f} MB per scan")
         dim = 3 * 28463
         costs = [(n, *pca_cost(n, dim)) for n in args.pca_n]
-        print("\n| N | PCA s (measured / projected) | PCA memory MB (measured / projected) |")
-        print("|---|---|---|")
+        streamed = [(n, *streamed_cost(n, dim)) for n in args.pca_n]
+        print("\n| N | in-memory PCA s | in-memory PCA MB | streamed PCA s (1 process, holes) | "
+              "streamed: MB per task |")
+        print("|---|---|---|---|---|")
         n0, t0, m0 = costs[-1]
-        for n, t, m in costs:
-            print(f"| {n} | {t:.1f} | {m:.0f} |")
+        for (n, t, m), (_, ts, ms) in zip(costs, streamed):
+            print(f"| {n} | {t:.1f} | {m:.0f} | {ts:.1f} | {ms:.0f} |")
         for n in (2000, 5000, 10000):
-            print(f"| {n} | ~{t0 * (n / n0) ** 2:.0f} | ~{m0 * n / n0:.0f} |")
+            print(f"| {n} | ~{t0 * (n / n0) ** 2:.0f} (projected) | ~{m0 * n / n0:.0f} (projected) | | "
+                  f"{streamed[-1][2]:.0f} (independent of N) |")
         for w in args.workers:
             speed = base / rows[w]["wall"]
             hours = 10000 * per_scan / speed / 3600

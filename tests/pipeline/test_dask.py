@@ -156,3 +156,23 @@ def test_a_worker_lost_mid_build_changes_nothing(scans, in_process, tmp_path):
     finally:
         eng.close()
     _assert_same_model(in_process[0], res)
+
+
+def test_streamed_pca_on_a_cluster_equals_the_in_memory_pca(tmp_path):
+    from mmbuild.model.pca import pca
+    from mmbuild.model.streamed import RowStore, pca_streamed
+
+    rng = np.random.default_rng(2)
+    X = rng.standard_normal((24, 4)) @ rng.standard_normal((4, 240)) + 0.01 * rng.standard_normal((24, 240))
+    M = np.ones(X.shape, bool)
+    M[::3, 50:90] = False
+    ref = pca(X, mask=M, variance_fraction=0.999)
+    eng = start_engine(workers=2)
+    try:
+        got = pca_streamed(RowStore.write(tmp_path / "rows", X, M, rows_per_block=8), variance_fraction=0.999,
+                           engine=eng)
+    finally:
+        eng.close()
+    assert got.n_components == ref.n_components
+    np.testing.assert_allclose(got.eigenvalues, ref.eigenvalues, rtol=1e-8)
+    np.testing.assert_allclose(np.abs(np.sum(got.components * ref.components, axis=1)), 1.0, atol=1e-9)
