@@ -473,7 +473,7 @@ def build_model(shapes: np.ndarray, colors: np.ndarray | None, faces: np.ndarray
                 color_variance_fraction: float | None = None,
                 color_n_components: int | None = None,
                 landmark_indices: np.ndarray | None = None, impute_rank: int | None = None,
-                max_iter: int = 200, tol: float = 1e-7) -> Model:
+                max_iter: int = 200, tol: float = 1e-7, solver=None) -> Model:
     """Build a morphable model from registered meshes.
 
     Runs :func:`generalised_procrustes` on the shapes (unless ``gpa`` is None/"none"), then
@@ -506,6 +506,9 @@ def build_model(shapes: np.ndarray, colors: np.ndarray | None, faces: np.ndarray
         Template landmark vertex ids, stored in the model.
     impute_rank, max_iter, tol
         Imputation controls passed to :func:`pca`.
+    solver : callable, optional
+        Replaces :func:`mmbuild.model.pca.pca` (same arguments and result), e.g. a
+        :class:`mmbuild.model.streamed.StreamedSolver` over blocks of scans on disk.
 
     Returns
     -------
@@ -542,7 +545,8 @@ def build_model(shapes: np.ndarray, colors: np.ndarray | None, faces: np.ndarray
         aligned = generalised_procrustes(X, mode=mode, mask=M).aligned
     D_mask = None if M.all() else np.repeat(M, 3, axis=1)
     data = np.where(M[..., None], aligned, 0.0).reshape(N, 3 * n)
-    shape_pca = pca(data, mask=D_mask, n_components=n_components,
+    solve = solver or pca
+    shape_pca = solve(data, mask=D_mask, n_components=n_components,
                     variance_fraction=variance_fraction, impute_rank=impute_rank,
                     max_iter=max_iter, tol=tol)
     log.info("build_model: shape model with %d components (%.2f%% of variance) from %d shapes",
@@ -550,7 +554,7 @@ def build_model(shapes: np.ndarray, colors: np.ndarray | None, faces: np.ndarray
     kwargs = {}
     if C is not None:
         cdata = np.where(M[..., None], C, 0.0).reshape(N, 3 * n)
-        color_pca = pca(cdata, mask=D_mask,
+        color_pca = solve(cdata, mask=D_mask,
                         n_components=n_components if color_n_components is None else color_n_components,
                         variance_fraction=(variance_fraction if color_variance_fraction is None
                                            else color_variance_fraction),

@@ -29,7 +29,7 @@ from mmbuild.errors import InputError
 from mmbuild.io import save_npy
 from mmbuild.model.pca import PCAResult, _choose_k, _solve_psd
 
-__all__ = ["RowStore", "pca_streamed"]
+__all__ = ["RowStore", "pca_streamed", "StreamedSolver"]
 
 log = logging.getLogger(__name__)
 
@@ -251,3 +251,31 @@ def pca_streamed(store: RowStore, *, n_components: int | None = None, variance_f
     return PCAResult(mean=mean, components=components, variances=np.clip(eig - noise, 0.0, None),
                      eigenvalues=eig, noise_variance=float(noise), total_variance=float(total_var),
                      scores=scores, n_iter=n_iter, converged=converged)
+
+
+@dataclass(frozen=True)
+class StreamedSolver:
+    """A drop-in for :func:`mmbuild.model.pca.pca` (``build_model(..., solver=...)``) that
+    stores the data as row blocks under ``folder`` and runs :func:`pca_streamed` on
+    ``engine``; data with more rows than columns go to the in-memory :func:`pca`."""
+
+    folder: Path
+    engine: object = None
+    rows_per_block: int = 32
+
+    def __call__(self, data, *, mask=None, **kwargs) -> PCAResult:
+        import shutil
+
+        from mmbuild.model.pca import pca
+
+        X = np.asarray(data)
+        if X.ndim != 2 or X.shape[1] < X.shape[0]:
+            return pca(data, mask=mask, **kwargs)
+        folder = Path(self.folder)
+        if folder.exists():
+            shutil.rmtree(folder)
+        try:
+            store = RowStore.write(folder, X, mask, rows_per_block=self.rows_per_block)
+            return pca_streamed(store, engine=self.engine, **kwargs)
+        finally:
+            shutil.rmtree(folder, ignore_errors=True)

@@ -79,11 +79,12 @@ def test_engine_sums_as_a_tree_and_keeps_item_order():
 def test_a_local_cluster_builds_the_model_of_one_process(scans, in_process, tmp_path):
     eng = start_engine(workers=2)
     try:
-        res = build(discover_scans(scans), tmp_path / "out", CFG, engine=eng)
+        # and the PCA over blocks of scans on disk, its tasks on the cluster
+        res = build(discover_scans(scans), tmp_path / "out", CFG.replace({"model.pca": "streamed"}), engine=eng)
     finally:
         eng.close()
     _assert_same_model(in_process[0], res)
-    assert not res.failed
+    assert not res.failed and not (tmp_path / "out" / "cache" / "pca").exists()
 
 
 def test_a_build_through_a_scheduler_started_from_the_command_line(scans, in_process, tmp_path):
