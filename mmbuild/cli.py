@@ -180,6 +180,8 @@ def _report_build(res, out: Path) -> None:
           f"; peak memory {res.peak_memory_mb:.0f} MB")
     if res.failed:
         print(f"{len(res.failed)} scan(s) failed and were skipped: see {out / 'failed.json'}")
+    if (out / "report" / "index.html").is_file():
+        print(f"report (model explorer, renders, scans): {out / 'report' / 'index.html'}")
 
 
 def _cmd_build(args) -> int:
@@ -384,6 +386,15 @@ def _cmd_transfer_expression(args) -> int:
                           dst.vertex_colors, rast)
     print(f"expression of {args.expression.name} (neutral {args.neutral.name}) on {len(args.dst)} mesh(es) -> {out} "
           f"(.ply + shaded .png)")
+    return 0
+
+
+def _cmd_report(args) -> int:
+    """Write a build's HTML report."""
+    from mmbuild.report import write_report
+
+    page = write_report(args.model_dir, out=args.output)
+    print(f"report -> {page} (open it in a browser; it works offline)")
     return 0
 
 
@@ -592,6 +603,11 @@ def build_parser() -> argparse.ArgumentParser:
     te.add_argument("dst", type=Path, nargs="+", help="destination neutrals (same build)")
     te.add_argument("-o", "--output", type=Path, required=True, help="output folder")
     te.set_defaults(func=_cmd_transfer_expression)
+
+    rp = command("report", "the build's HTML report (model explorer, renders, metrics, scans) in MODEL_DIR/report")
+    rp.add_argument("model_dir", type=Path, help="a build output folder")
+    rp.add_argument("-o", "--output", type=Path, default=None, help="report folder (default: MODEL_DIR/report)")
+    rp.set_defaults(func=_cmd_report)
 
     ex = command("export", "write a built model in another format (eos for eos-py's fitting)")
     ex.add_argument("model_dir", type=Path, help="a build output folder (model.h5, template.npz)")

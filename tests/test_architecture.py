@@ -13,7 +13,7 @@ PKG = Path(mmbuild.__file__).resolve().parent
 #: ICT-FaceKit samples and correspondence metrics (evaluation helpers using the model) high
 RANK = {"errors": 0, "mesh": 0, "landmarks": 0, "progress": 0, "engine": 0, "io": 1, "geometry": 2, "datasets.synth": 2,
         "datasets.folders": 2, "uv": 3, "correspond": 4, "align": 5, "model": 6, "datasets": 7, "build": 7,
-        "bench": 8, "cli": 9, "__main__": 9}
+        "report": 7, "web": 0, "bench": 8, "cli": 9, "__main__": 9}
 
 
 def _modules():

@@ -21,7 +21,8 @@ from mmbuild.build.cache import BuildLayout, remove_stale_temporaries
 from mmbuild.build.config import BuildConfig
 from mmbuild.build.stages import (FaultLog, StageContext, align_stage, correspond_stage, export_stage, model_stage,
                                   resample_stage, resolve_scans, template_stage, unwrap_stage)
-from mmbuild.io import save_text
+from mmbuild.errors import MmbuildError
+from mmbuild.io import save_json, save_text
 from mmbuild.mesh import TexturedMesh
 from mmbuild.progress import progress as progress_bars
 from mmbuild.uv.layout import UVLayout, auto_layout
@@ -83,6 +84,17 @@ def reference_layout(projection: str) -> UVLayout:
     dummy = TexturedMesh(lm, np.array([[0, 1, 2]], dtype=np.int64), landmarks=lm)
     placed = place(dummy, projection=projection).apply(lm)
     return auto_layout(placed, projection, landmarks=placed, margin=0.2, forehead=0.5)
+
+
+def _report(out: Path, rasteriser) -> None:
+    """The build's report (``OUT/report/index.html``); a report that cannot be written is logged,
+    the model is not lost for it."""
+    from mmbuild.report import write_report
+
+    try:
+        write_report(out, rasteriser=rasteriser)
+    except (MmbuildError, OSError, ValueError) as exc:
+        log.error("the report could not be written: %s", exc)
 
 
 @contextmanager
@@ -149,6 +161,9 @@ def build(scans, out, config: BuildConfig | None = None, *, attributes=None, pro
     with _stage("export", timings):
         export_stage(ctx, model, registered)
     ctx.faults.write()
+    save_json(paths.out / "timings.json", timings)
+    with _stage("report", timings):
+        _report(paths.out, rasteriser)
     peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
     log.info("built a model from %d scans (%d failed): %s", len(registered.names), len(ctx.faults.records),
              ", ".join(f"{k} {v:.1f}s" for k, v in timings.items()))

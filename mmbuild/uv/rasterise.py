@@ -84,7 +84,7 @@ def load_shader(name: str) -> str:
             return res.read_text(encoding="utf-8")
     except ModuleNotFoundError:
         pass
-    path = Path(__file__).resolve().parents[1] / "shaders" / name
+    path = Path(__file__).resolve().parents[2] / "shaders" / name
     if not path.is_file():
         raise FileNotFoundError(f"shader {name!r} not found in the mmbuild.shaders package or {path.parent}")
     return path.read_text(encoding="utf-8")

@@ -26,7 +26,9 @@ def test_shader_folder_has_only_tested_shaders():
 
     folder = Path(__file__).resolve().parents[2] / "shaders"
     files = {p.name for p in folder.iterdir() if p.suffix in (".vert", ".frag", ".geom", ".glsl")}
-    assert files == {name for pair in SHADERS for name in pair}
+    from mmbuild.report import WEBGL_SHADERS  # compiled by the browser: tests/test_report.py
+
+    assert files == {name for pair in SHADERS for name in pair} | set(WEBGL_SHADERS)
 
 
 def test_missing_shader_is_a_clear_error():

@@ -1,0 +1,1 @@
+"""Files the report ships beside its page (the model explorer)."""
