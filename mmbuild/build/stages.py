@@ -1,0 +1,811 @@
+"""The stages of a build, each a function of explicit inputs and outputs.
+
+Every per-scan step (:func:`unwrap_one`, :func:`resample_one`) is a function of one scan
+plus shared, read-only state (:class:`StageContext`), writing only that scan's cache
+files; a stage loops over its scans and records the scans that fail in the
+:class:`FaultLog`. The group steps (alignment, template, model) read the per-scan results
+from the cache (:class:`~mmbuild.build.cache.BuildLayout`).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import logging
+import os
+import shutil
+from dataclasses import dataclass, field
+from functools import partial
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+
+from mmbuild.align.groupwise import (TPSFailure, align_scans, estimate_landmark_noise, flow_feature, landmark_pixels,
+                                     pixels_per_mm, reference_landmarks, texture_agreement)
+from mmbuild.align.warps import warp_image, warp_mask
+from mmbuild.build.cache import BuildLayout, hash_json, source_key
+from mmbuild.build.config import CACHE_VERSION, BuildConfig
+from mmbuild.build.template import face_region, template_from_mesh
+from mmbuild.engine import LocalEngine
+from mmbuild.errors import SCAN_FAULTS, InputError, MmbuildError
+from mmbuild.io import save_npy, save_npz, save_text, write_failed
+from mmbuild.io.checks import check_scan
+from mmbuild.io.scans import ScanSource, has_landmarks, load_source, source_label
+from mmbuild.mesh import TexturedMesh
+from mmbuild.uv.layout import UVLayout
+from mmbuild.uv.resample import Template, grid_template, resample
+from mmbuild.uv.scan import load_uv_images, save_uv_images, unwrap_scan
+
+__all__ = ["Scan", "FaultLog", "StageContext", "Unwrapped", "Alignment", "Resampled",
+           "resolve_scans", "correspond_stage", "unwrap_one", "unwrap_stage", "align_stage", "template_stage",
+           "resample_one", "resample_stage", "model_stage", "export_stage"]
+
+log = logging.getLogger(__name__)
+
+#: beyond the landmarks the shared template region keeps the surface facing the cylinder's
+#: side more than its axis (|n_y| <= cos 45°)
+_END_ON = float(np.sqrt(0.5))
+#: a scan that covers less than this share of the template is refused
+_MIN_TEMPLATE_SHARE = 0.05
+
+
+# --------------------------------------------------------------------------------------
+# shared state
+# --------------------------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class Scan:
+    """One input scan: its source (a path, a :class:`ScanSource` or a mesh), its unique name,
+    and the per-vertex attributes to carry through the registration (or ``None``)."""
+
+    source: object
+    name: str
+    attributes: dict | None = None
+
+    @property
+    def label(self) -> str:
+        return source_label(self.source)
+
+
+@dataclass
+class FaultLog:
+    """The scans a build skipped: ``{"scan", "stage", "error"}`` each, in ``failed.json``."""
+
+    out: Path
+    records: list = field(default_factory=list)
+
+    def record(self, scan: Scan, stage: str, exc: BaseException) -> None:
+        log.error("skipping %s: %s", scan.name, exc)
+        self.records.append({"scan": scan.label, "stage": stage, "error": str(exc)})
+
+    def write(self) -> None:
+        write_failed(self.out, self.records)
+
+    def need_two(self, n: int, what: str) -> None:
+        """Stop the build (writing ``failed.json``) when fewer than two scans are left."""
+        if n < 2:
+            self.write()
+            raise MmbuildError(f"only {n} scan(s) could be {what}; a model needs at least 2 "
+                               f"(see {self.out / 'failed.json'} for why the others were skipped)")
+
+
+@dataclass(frozen=True)
+class TaskContext:
+    """What a per-scan task needs (small and picklable: it travels to cluster workers)."""
+
+    cfg: BuildConfig
+    paths: BuildLayout
+    layout: UVLayout
+
+    @property
+    def size(self) -> tuple[int, int]:
+        return (self.cfg.uv.size, self.cfg.uv.size)
+
+
+@dataclass(frozen=True)
+class StageContext(TaskContext):
+    """Read-only state every stage shares (the fault log only grows): the task context plus
+    the fault log, the progress bar, an optional rasteriser (this process only) and the
+    engine the per-scan work runs on."""
+
+    faults: FaultLog = None
+    bar: Callable = lambda it, **kw: it
+    rasteriser: object = None
+    engine: object = None
+
+    def __post_init__(self):
+        if self.engine is None:
+            object.__setattr__(self, "engine", LocalEngine(self.bar))
+
+    @property
+    def task(self) -> TaskContext:
+        return TaskContext(self.cfg, self.paths, self.layout)
+
+    @property
+    def in_process(self) -> bool:
+        return isinstance(self.engine, LocalEngine)
+
+
+class _OneScanImages:
+    """UV images of one scan at a time, loaded from the cache on demand (a copy sent to a
+    worker starts empty)."""
+
+    def __init__(self, paths: BuildLayout):
+        self._paths, self._name, self._images = paths, None, None
+
+    def __getstate__(self):
+        return {"_paths": self._paths, "_name": None, "_images": None}
+
+    def __call__(self, name: str):
+        if name != self._name:
+            self._images = None  # one scan in memory at a time
+            self._images, self._name = load_uv_images(self._paths.uv_images(name)), name
+        return self._images
+
+    def clear(self) -> None:
+        self._name, self._images = None, None
+
+
+def resolve_scans(scans, attributes=None) -> list[Scan]:
+    """Name every scan once (file stem, mesh name or ``scan_0007``); names must be unique.
+
+    Parameters
+    ----------
+    scans : list of path-like, ScanSource or TexturedMesh
+    attributes : list of dict[str, (n_i,) array], optional
+        One dict per scan.
+    """
+    scans = list(scans)
+    if attributes is not None and len(attributes) != len(scans):
+        raise InputError("attributes", f"needs one dict per scan ({len(scans)}), got {len(attributes)}")
+    names = [_scan_name(s, i) for i, s in enumerate(scans)]
+    if len(set(names)) != len(names):
+        dup = sorted({n for n in names if names.count(n) > 1})
+        raise InputError("scans", f"scan names must be unique, repeated: {dup}")
+    return [Scan(s, n, None if attributes is None else attributes[i]) for i, (s, n) in enumerate(zip(scans, names))]
+
+
+def _scan_name(src, index: int) -> str:
+    if isinstance(src, TexturedMesh):
+        return src.name if src.name and src.name != "mesh" else f"scan_{index:04d}"
+    return src.name if isinstance(src, ScanSource) else ScanSource(path=Path(src)).name
+
+
+def _load_checked(scan: Scan, cfg: BuildConfig, *, landmarks=None) -> TexturedMesh:
+    """Load a scan and run the scan checks (landmark count and placement, winding, units) of
+    :func:`mmbuild.io.checks.check_scan`."""
+    mesh = load_source(scan.source, landmarks=landmarks, allow_outside=cfg.input.allow_outside_paths)
+    return check_scan(mesh, n_landmarks=cfg.input.landmarks, units=cfg.input.units)[0]
+
+
+def _landmarked_scan(scan: Scan, cfg: BuildConfig, transferred: np.ndarray | None) -> TexturedMesh:
+    """A scan as it is unwrapped: its own landmarks or the ``(L, 3)`` transferred ones, checked."""
+    mesh = load_source(scan.source, landmarks=False if transferred is not None else None,
+                       allow_outside=cfg.input.allow_outside_paths)
+    if transferred is not None:
+        mesh = mesh.replace(landmarks=transferred)
+    if mesh.landmarks is None:
+        raise InputError(mesh.source, "has no landmarks, and none were transferred to it (give a landmark file "
+                                      "beside it, see mmbuild.io.find_landmarks, or build it with at least one "
+                                      "usable landmarked scan and correspond on)")
+    return check_scan(mesh, n_landmarks=cfg.input.landmarks, units=cfg.input.units)[0]
+
+
+# --------------------------------------------------------------------------------------
+# stage 0: functional-map landmarks for scans without any
+# --------------------------------------------------------------------------------------
+
+def correspond_stage(ctx: StageContext, scans: list[Scan]) -> tuple[dict, set]:
+    """Functional-map landmarks for the scans that have none (cached per scan).
+
+    Returns
+    -------
+    landmarks : dict[str, (L, 3) float64]
+        By scan name.
+    failed : set of str
+        Names of the scans that failed here (already recorded).
+    """
+    cfg, paths = ctx.cfg, ctx.paths
+    bad = set()
+    marked = {}
+    for s in scans:
+        try:
+            marked[s.name] = has_landmarks(s.source)
+        except SCAN_FAULTS as exc:
+            ctx.faults.record(s, "correspond", exc)
+            bad.add(s.name)
+    need = [s for s in scans if s.name in marked and not marked[s.name]]
+    if not need or cfg.correspond.mode == "off":
+        return {}, bad
+    from mmbuild.correspond.transfer import (CORRESPOND_VERSION, SHIPPED_REFERENCE_NAME, SPECTRAL_EVERY,
+                                             shipped_reference, transfer_to_each)
+
+    # the reference: the first landmarked scan that loads and passes the checks; with no
+    # landmarked scan at all, the reference face shipped with the package
+    ref_mesh, ref = None, None
+    for s in (s for s in scans if marked.get(s.name)):
+        try:
+            ref_mesh, ref = _load_checked(s, cfg), s
+            break
+        except SCAN_FAULTS as exc:
+            ctx.faults.record(s, "correspond", exc)
+            bad.add(s.name)
+    if ref_mesh is None:
+        if any(marked.values()):
+            log.error("no usable landmarked scan: functional maps need one landmarked reference; "
+                      "the %d scan(s) without landmarks are skipped", len(need))
+            return {}, bad
+        ref_mesh = shipped_reference()
+        log.info("no scan has landmarks: functional maps from the shipped reference %s (%s, %d vertices)",
+                 SHIPPED_REFERENCE_NAME, ref_mesh.source, ref_mesh.n_vertices)
+    ref_name = ref.name if ref is not None else SHIPPED_REFERENCE_NAME
+    c = cfg.correspond
+    refine = c.refine and not c.extrinsic
+    ckey = {"ref": source_key(ref.source) if ref is not None else ref_mesh.source, "mode": c.mode,
+            "k": c.k, "ortho": c.orthonormal, "refine": refine, "v": CACHE_VERSION,
+            "landmarks": "barycentric", "spectral_every": list(SPECTRAL_EVERY),
+            "extrinsic": c.extrinsic, "cv": CORRESPOND_VERSION}
+    result, todo = {}, []
+    for s in need:
+        f, kf = paths.transferred_landmarks(s.name), paths.transfer_key(s.name)
+        key = hash_json({**ckey, "src": source_key(s.source)})
+        if f.exists() and kf.exists() and kf.read_text() == key:
+            result[s.name] = np.load(f, allow_pickle=False)
+        else:
+            todo.append((s, key))
+    if not todo:
+        return result, bad
+    if c.mode == "groupwise":
+        # the whole collection at once (a cached scan is recomputed with the others)
+        todo = [(s, hash_json({**ckey, "src": source_key(s.source)})) for s in need]
+
+    def fault(item, exc):
+        ctx.faults.record(item[0], "correspond", exc)
+        bad.add(item[0].name)
+
+    done = transfer_to_each(ref_mesh, todo, lambda item: _load_checked(item[0], cfg, landmarks=False), k=c.k,
+                            mode=c.mode, orthonormal=c.orthonormal, refine=refine, extrinsic=c.extrinsic,
+                            cache_dir=paths.eigenbasis, engine=ctx.engine, on_fault=fault)
+    for (s, key), tr in done:
+        f = paths.transferred_landmarks(s.name)
+        f.parent.mkdir(parents=True, exist_ok=True)
+        save_npy(f, tr.landmarks)
+        save_npy(paths.transfer_map(s.name), tr.C_rs)
+        save_text(paths.transfer_key(s.name), key)
+        result[s.name] = tr.landmarks
+    log.info("functional-map landmarks for %d scan(s) from reference %s", len(done), ref_name)
+    return result, bad
+
+
+# --------------------------------------------------------------------------------------
+# stage 1: unwrap
+# --------------------------------------------------------------------------------------
+
+@dataclass(frozen=True, eq=False)
+class Unwrapped:
+    """A scan's cached UV images: the cache key, its landmarks in reference pixels ``(L, 2)``,
+    and whether this run (re)made them."""
+
+    scan: Scan
+    key: str
+    landmark_px: np.ndarray
+    recomputed: bool
+
+
+def unwrap_one(ctx: TaskContext, scan: Scan, transferred: np.ndarray | None, rasteriser) -> Unwrapped:
+    """Place, unwrap and rasterise one scan into its cache folder (skipped when the cache is
+    valid). ``transferred``: its ``(L, 3)`` functional-map landmarks, or ``None``;
+    ``rasteriser()`` returns the rasteriser to use."""
+    cfg, paths = ctx.cfg, ctx.paths
+    folder = paths.scan(scan.name)
+    key = hash_json({"src": source_key(scan.source), "cfg": cfg.unwrap_key(),
+                     "lm": None if transferred is None else hashlib.sha256(transferred.tobytes()).hexdigest(),
+                     "attrs": sorted((scan.attributes or {}).keys()),
+                     "curv": "curvature" in cfg.flow.channels})
+    key_file = paths.unwrap_key(scan.name)
+    cached = (key_file.exists() and key_file.read_text() == key and paths.uv_images(scan.name).exists()
+              and paths.landmark_pixels(scan.name).exists())
+    if not cached:
+        mesh = _landmarked_scan(scan, cfg, transferred)
+        attrs = dict(scan.attributes or {})
+        if "curvature" in cfg.flow.channels:
+            from mmbuild.geometry.curvature import curvatures
+
+            attrs["_mean_curvature"] = curvatures(mesh.vertices, mesh.faces).mean
+        images = unwrap_scan(mesh.replace(name="uv"), projection=cfg.uv.projection, size=ctx.size,
+                             layout=ctx.layout, attributes=attrs, rasteriser=rasteriser())
+        if images.texture is None:
+            raise InputError(mesh.source, "has neither a texture nor vertex colours")
+        if folder.exists():
+            shutil.rmtree(folder)
+        folder.mkdir(parents=True)
+        save_uv_images(folder, images, compression=cfg.uv.cache_compression, preview=False)
+        px = landmark_pixels(images.placement.apply(mesh.landmarks), ctx.layout, ctx.size)
+        save_npy(paths.landmark_pixels(scan.name), px)
+        save_text(key_file, key)
+    px = np.load(paths.landmark_pixels(scan.name), allow_pickle=False)
+    return Unwrapped(scan, key, px, not cached)
+
+
+def unwrap_stage(ctx: StageContext, scans: list[Scan], transferred: dict, skip: set) -> list[Unwrapped]:
+    """:func:`unwrap_one` for every scan not in ``skip`` (a task per scan). In this process a
+    rasteriser is made on first use when the context has none (a fully cached re-run needs
+    none); on a cluster each worker process keeps one."""
+    from mmbuild.uv.rasterise import UVRasteriser
+
+    made = []
+
+    def rasteriser():
+        if ctx.rasteriser is not None:
+            return ctx.rasteriser
+        if not made:
+            made.append(UVRasteriser())
+        return made[0]
+
+    todo = [(s, transferred.get(s.name)) for s in scans if s.name not in skip]  # skipped: already recorded
+    try:
+        step = partial(_unwrap_task, ctx.task, rasteriser if ctx.in_process else _process_rasteriser)
+        outcomes = ctx.engine.try_map(step, todo, desc="unwrap")
+    finally:
+        for r in made:
+            r.release()
+    done = []
+    for (s, _), out in zip(todo, outcomes):
+        if out.ok:
+            done.append(out.value)
+        else:
+            ctx.faults.record(s, "unwrap", out.error)
+    ctx.faults.need_two(len(done), "unwrapped")
+    return done
+
+
+def _unwrap_task(ctx: TaskContext, rasteriser, item) -> Unwrapped:
+    return unwrap_one(ctx, item[0], item[1], rasteriser)
+
+
+_PROCESS_RASTERISER = []
+
+
+def _process_rasteriser():
+    """The rasteriser of this (worker) process, made on first use and released at exit."""
+    if not _PROCESS_RASTERISER:
+        import atexit
+
+        from mmbuild.uv.rasterise import UVRasteriser
+
+        r = UVRasteriser()
+        atexit.register(r.release)
+        _PROCESS_RASTERISER.append(r)
+    return _PROCESS_RASTERISER[0]
+
+
+# --------------------------------------------------------------------------------------
+# stage 2: alignment (TPS + groupwise flow) of the whole group
+# --------------------------------------------------------------------------------------
+
+@dataclass(frozen=True, eq=False)
+class Alignment:
+    """The aligned group: its scans, which have hand-placed landmarks, the reference landmark
+    pixels ``(L, 2)``, the group key naming the cached maps, and the flow history."""
+
+    scans: list
+    trusted: np.ndarray
+    ref_lm: np.ndarray
+    group: str
+    history: list
+
+    @property
+    def names(self) -> list[str]:
+        return [u.scan.name for u in self.scans]
+
+
+class _ScanFault(Exception):
+    """A scan of the group could not be aligned (``index`` into the group)."""
+
+    def __init__(self, index: int, error: BaseException):
+        super().__init__(str(error))
+        self.index = index
+        self.error = error
+
+
+def align_stage(ctx: StageContext, unwrapped: list[Unwrapped], transferred: dict) -> Alignment:
+    """Align the group into ``cache/<name>/map-<group>.npy`` (reused when all exist); a scan
+    whose alignment fails is recorded and the group is aligned again without it."""
+    group = list(unwrapped)
+    images = _OneScanImages(ctx.paths)
+    while True:
+        trusted = np.array([u.scan.name not in transferred for u in group])
+        lm_px = np.stack([u.landmark_px for u in group])
+        # the reference layout comes from hand-placed landmarks when there are any
+        ref_lm = reference_landmarks(lm_px[trusted] if trusted.any() else lm_px)
+        key = hash_json({"keys": [u.key for u in group], "cfg": ctx.cfg.align_key()})
+        history = []
+        try:
+            if not all(ctx.paths.alignment_map(u.scan.name, key).exists() for u in group):
+                history = _align_group(ctx, group, trusted, lm_px, ref_lm, key, images, transferred)
+            return Alignment(group, trusted, ref_lm, key, history)
+        except _ScanFault as fault:
+            images.clear()
+            ctx.faults.record(group[fault.index].scan, "align", fault.error)
+            del group[fault.index]
+            ctx.faults.need_two(len(group), "aligned")
+
+
+def _align_group(ctx: StageContext, group, trusted, lm_px, ref_lm, key: str, images, transferred) -> list:
+    """TPS + groupwise flow of the whole group; returns the flow history.
+
+    Raises
+    ------
+    _ScanFault
+        A scan's landmark TPS failed.
+    """
+    cfg, paths, size = ctx.cfg, ctx.paths, ctx.size
+    names = [u.scan.name for u in group]
+    n = len(group)
+    extra = {}
+    if cfg.align.feature_matches and trusted.any() and not trusted.all():
+        extra = _feature_control_points(ctx, group, trusted, lm_px, ref_lm, transferred)
+    work = {j: paths.work_map(names[j]) for j in range(n)}
+
+    def load(j):
+        im = images(names[j])
+        return flow_feature(im.texture, im.normals, channels=cfg.flow.channels,
+                            curvature=im.extras.get("_mean_curvature")), im.mask
+
+    fl, al = cfg.flow, cfg.align
+    flow_kwargs = {"method": fl.method, "preset": fl.preset, "max_flow_px": fl.max * cfg.uv.size * fl.scale,
+                   "smooth": fl.smooth * cfg.uv.size * fl.scale}
+    target = trusted if fl.target == "landmarked" and trusted.any() else None
+    ppm = pixels_per_mm(ctx.layout, size)
+    flow_px = al.landmark_flow_error * ppm
+    noise = None
+    if al.landmark_noise == "auto" and trusted.sum() >= 3:
+        noise = estimate_landmark_noise(ref_lm, lm_px[trusted], floor_px=al.landmark_noise_floor * ppm,
+                                        flow_px=flow_px)
+        log.info("landmark noise %.2f mm per axis: TPS smoothing %.3g px², anchor strength %.2f",
+                 noise.sigma_px / ppm, noise.tps_regularisation, noise.anchor_strength)
+
+    def skin_gate():
+        from scipy.spatial import cKDTree
+
+        # skin detail of one person agrees, of different people not (about 0); brows,
+        # lash lines and lips near the landmarks are shared by everyone and left out
+        yy, xx = np.mgrid[: size[0], : size[1]]
+        near = cKDTree(ref_lm).query(np.stack([xx.ravel(), yy.ravel()], 1), distance_upper_bound=8.0 * ppm)[0]
+        sel = np.unique(np.linspace(0, n - 1, min(n, 12)).round().astype(int))  # bounded memory
+        agree = texture_agreement(len(sel), lambda k: (images(names[sel[k]]).texture, images(names[sel[k]]).mask),
+                                  lambda k: np.load(work[sel[k]], allow_pickle=False), sigma=0.5 * ppm,
+                                  exclude=np.isfinite(near).reshape(size))
+        med = float(np.nanmedian(agree)) if np.isfinite(agree).any() else 0.0
+        log.info("skin-detail agreement between the scans %.2f (flow from %.2f)", med, fl.skin_threshold)
+        return med >= fl.skin_threshold
+
+    gate = skin_gate if fl.skin_check and "texture" in fl.channels and n >= 2 else None
+    try:
+        ares = align_scans(lm_px, ref_lm, size, load, lambda j: np.load(work[j], allow_pickle=False),
+                           lambda j, m: save_npy(work[j], m), trusted=trusted, noise=noise, flow_px=flow_px,
+                           consensus_passes=al.consensus_passes, passes=al.passes,
+                           tps_regularisation=al.tps_regularisation, tps_stride=al.tps_stride, extra=extra,
+                           flow=fl.enabled, flow_rounds=fl.rounds, flow_scale=fl.scale,
+                           flow_kwargs=flow_kwargs, anchor=fl.anchor, target_scans=target,
+                           target_rounds=fl.target_rounds, flow_gate=gate,
+                           local_radius=al.local_radius * ppm if al.local_radius > 0 else None,
+                           engine=ctx.engine)
+    except TPSFailure as exc:
+        raise _ScanFault(exc.index, InputError(group[exc.index].scan.label,
+                                               f"its landmark thin-plate spline failed ({exc.error})")) from None
+    for j in range(n):
+        for old in paths.scan(names[j]).glob("map-*.npy"):
+            if old != work[j]:
+                old.unlink()
+        os.replace(work[j], paths.alignment_map(names[j], key))
+    return ares.history
+
+
+def _feature_control_points(ctx: StageContext, group, trusted, lm_px, ref_lm, transferred) -> dict:
+    """SIFT matches of each functional-map-landmarked scan with the landmarked reference scan
+    as TPS control points (see ``AlignOptions.feature_matches``).
+
+    Returns
+    -------
+    dict[int, (scan (q, 2), ref (q, 2))]
+        Keyed by position in ``group``.
+    """
+    from mmbuild.align.groupwise import feature_control_points
+    from mmbuild.correspond.matches import reliable_matches, three_cycle_filter
+    from mmbuild.correspond.transfer import lifted_evecs
+    from mmbuild.uv.rasterise import UVRasteriser
+
+    cfg, paths = ctx.cfg, ctx.paths
+    names = [u.scan.name for u in group]
+    r = int(np.flatnonzero(trusted)[0])
+    free = [j for j in range(len(group)) if not trusted[j]]
+    rast = ctx.rasteriser or UVRasteriser()
+
+    def scan(j):
+        mesh = _landmarked_scan(group[j].scan, cfg, transferred.get(names[j]))
+        images = unwrap_scan(mesh.replace(name=names[j]), projection=cfg.uv.projection, size=ctx.size,
+                             layout=ctx.layout, rasteriser=rast)
+        return mesh.replace(name=names[j]), images, lifted_evecs(mesh, cache_dir=paths.eigenbasis)
+
+    def c_rs(j):
+        return np.load(paths.transfer_map(names[j]), allow_pickle=False)
+
+    result, to_ref = {}, {}
+    try:
+        try:
+            ref = scan(r)
+        except (MmbuildError, ValueError, OSError) as exc:
+            log.warning("reference %s cannot be loaded for feature matches (%s); landmarks only", names[r], exc)
+            return result
+        loaded = {}
+
+        def get(j):
+            # the last two scans stay loaded: scan t of one 3-cycle is scan s of the next
+            if j not in loaded:
+                if len(loaded) >= 2:
+                    del loaded[next(iter(loaded))]
+                loaded[j] = scan(j)
+            return loaded[j]
+
+        def matches_to_ref(j):
+            if j not in to_ref:
+                to_ref[j] = reliable_matches(*get(j), *ref, c_rs(j))
+            return to_ref[j]
+
+        for pos, j in enumerate(ctx.bar(free, desc="feature matches")):
+            try:
+                m_sr = matches_to_ref(j)
+                if len(free) > 1:
+                    # 3-cycle through the next functional-map scan t: s -> t, t -> r, s -> r
+                    t = free[(pos + 1) % len(free)]
+                    C_ts = np.linalg.lstsq(c_rs(t), c_rs(j), rcond=None)[0]
+                    s_imgs = get(j)
+                    m_tr = matches_to_ref(t)
+                    m_st = reliable_matches(*s_imgs, *get(t), C_ts)
+                    keep = three_cycle_filter(m_st, m_tr, m_sr, vertices_3=ref[0].vertices, tol=2.0).keep_13
+                    m_sr = m_sr.select(keep)
+                pts = feature_control_points(m_sr.pix_1, m_sr.pix_2, lm_px[r], ref_lm)
+                log.info("%s: %d feature matches with %s (3-cycle checked) -> %d control points", names[j],
+                         len(m_sr), names[r], len(pts[0]))
+                if len(pts[0]) >= 3:
+                    result[j] = pts
+            except SCAN_FAULTS as exc:
+                log.warning("%s: no feature matches (%s); landmarks only", names[j], exc)
+    finally:
+        if ctx.rasteriser is None:
+            rast.release()
+    return result
+
+
+# --------------------------------------------------------------------------------------
+# stage 3: template over the reference face region
+# --------------------------------------------------------------------------------------
+
+def template_stage(ctx: StageContext, alignment: Alignment) -> Template:
+    """The template: a regular grid over the region enough aligned scans cover (or the
+    user's template mesh moved onto the reference landmarks)."""
+    cfg, size = ctx.cfg, ctx.size
+    end_on = cfg.template.region != "face" and cfg.uv.projection == "cylindrical"
+    coverage, axial = ctx.engine.total(partial(_coverage_part, ctx.task, alignment.group, end_on), alignment.names,
+                                       desc="template")
+    covered = coverage >= cfg.template.coverage * len(alignment.scans)
+    # beyond the landmarks, where the cylinder sees the surface end-on (under the chin, the
+    # top of the head) a UV pixel spans millimetres of surface and nothing anchors the map
+    facing = axial / np.maximum(coverage, 1) <= _END_ON if end_on else None
+    region = face_region(covered, alignment.ref_lm, cfg.template.region, facing=facing)
+    if cfg.template.mesh:
+        return template_from_mesh(cfg.template.mesh, ctx.layout, alignment.ref_lm, size)
+    return grid_template(region, spacing=cfg.template.spacing, landmarks=alignment.ref_lm)
+
+
+def _coverage_part(ctx: TaskContext, group: str, end_on: bool, name: str):
+    """One scan's part of the template coverage: its warped mask ``(H, W)`` and, with
+    ``end_on``, how much its warped normals face the cylinder's axis (else 0)."""
+    m = np.load(ctx.paths.alignment_map(name, group), allow_pickle=False)
+    im = load_uv_images(ctx.paths.uv_images(name))
+    wm = warp_mask(im.mask, m)
+    axial = 0.0
+    if end_on:
+        nrm = warp_image(im.normals, m, mask=im.mask)
+        axial = np.where(wm, np.abs(np.nan_to_num(nrm[:, :, 1])), 0.0)
+    return wm.astype(np.float64), axial
+
+
+# --------------------------------------------------------------------------------------
+# stage 4: resampling onto the template
+# --------------------------------------------------------------------------------------
+
+@dataclass(frozen=True, eq=False)
+class Resampled:
+    """The registered group on the template: ``shapes``/``colors`` ``(N, n, 3)`` in each scan's
+    placed frame (NaN = missing), ``present`` ``(N, n)``, ``extras`` ``{name: (N, n)}``, the
+    placements and the template vertex ids ``(n,)`` of the original template."""
+
+    names: list
+    placements: list
+    shapes: np.ndarray
+    colors: np.ndarray
+    present: np.ndarray
+    extras: dict
+    template: Template
+    template_ids: np.ndarray
+
+
+def resample_one(ctx: TaskContext, u: Unwrapped, alignment: Alignment, template: Template, extra_names, images):
+    """One scan's aligned UV images sampled at the template vertices.
+
+    Returns
+    -------
+    values : dict[str, (n, c) float64]
+        ``"shape"``, ``"texture"`` and the extra attributes.
+    present : (n,) bool
+    placement : mmbuild.uv.placement.Placement
+    """
+    im = images(u.scan.name) if images is not None else load_uv_images(ctx.paths.uv_images(u.scan.name))
+    imgs = {"shape": im.shape, "texture": im.texture[:, :, :3]}
+    for k in extra_names:
+        imgs[k] = im.extras[k]
+    m = np.load(ctx.paths.alignment_map(u.scan.name, alignment.group), allow_pickle=False)
+    vals, pres, _ = resample(m, template, imgs, mask=im.mask)
+    if pres.mean() < _MIN_TEMPLATE_SHARE:
+        raise InputError(u.scan.label, f"covers only {100 * pres.mean():.1f}% of the template (the other scans: "
+                                       f"{100 * ctx.cfg.template.coverage:.0f}% or more of it); wrong landmarks "
+                                       f"or units?")
+    return vals, pres, im.placement
+
+
+def resample_stage(ctx: StageContext, alignment: Alignment, template: Template) -> Resampled:
+    """:func:`resample_one` for every aligned scan (a task per scan); a scan that fails is
+    recorded and dropped."""
+    group = alignment.scans
+    n, nv = len(group), template.n_vertices
+    shapes = np.full((n, nv, 3), np.nan)
+    colors = np.full((n, nv, 3), np.nan)
+    present = np.zeros((n, nv), bool)
+    extra_names = sorted(group[0].scan.attributes.keys()) if group[0].scan.attributes is not None else []
+    extras = {k: np.full((n, nv), np.nan) for k in extra_names}
+    placements, ok = [], np.ones(n, bool)
+    slim = Alignment([], alignment.trusted, alignment.ref_lm, alignment.group, [])  # what a task needs
+    outcomes = ctx.engine.try_map(partial(_resample_task, ctx.task, slim, template, extra_names), group,
+                                  desc="resample")
+    for j, out in enumerate(outcomes):
+        if not out.ok:
+            ctx.faults.record(group[j].scan, "resample", out.error)
+            ok[j] = False
+            continue
+        vals, pres, placement = out.value
+        shapes[j], colors[j], present[j] = vals["shape"], vals["texture"], pres
+        for k in extra_names:
+            extras[k][j] = vals[k][:, 0] if vals[k].ndim == 2 else vals[k]
+        placements.append(placement)
+    ctx.faults.need_two(int(ok.sum()), "resampled")
+    return Resampled([u.scan.name for u, k in zip(group, ok) if k], placements, shapes[ok], colors[ok],
+                     present[ok], {k: v[ok] for k, v in extras.items()}, template,
+                     np.arange(template.n_vertices))
+
+
+def _resample_task(ctx: TaskContext, alignment: Alignment, template: Template, extra_names, u: Unwrapped):
+    return resample_one(ctx, u, alignment, template, extra_names, None)
+
+
+# --------------------------------------------------------------------------------------
+# stage 5: model and export
+# --------------------------------------------------------------------------------------
+
+def subjects_and_expressions(names: list, scans: list[Scan]):
+    """Which registered scans are neutral, and each expression scan's neutral, from the
+    ``subject`` and ``expression`` columns of ``scans.csv`` (``neutral`` marks a subject's
+    neutral scan).
+
+    Returns
+    -------
+    identity : (N,) bool
+        The scans the identity model is built from (every scan without subject columns).
+    neutral_of : (N,) int64
+        The index of each expression scan's neutral scan, -1 for the others.
+    """
+    by_name = {s.name: s for s in scans}
+    info = []
+    for name in names:
+        extra = getattr(by_name[name].source, "extra", None) or {}
+        info.append(((extra.get("subject") or "").strip(), (extra.get("expression") or "").strip().lower()))
+    n = len(names)
+    if not any(subj for subj, _ in info):
+        return np.ones(n, bool), np.full(n, -1, np.int64)
+    neutral = {}
+    for i, (subj, expr) in enumerate(info):
+        if subj and expr == "neutral":
+            if subj in neutral:
+                log.warning("subject %s has more than one neutral scan; using %s", subj, names[neutral[subj]])
+            else:
+                neutral[subj] = i
+    identity = np.array([expr == "neutral" or not subj for subj, expr in info])
+    neutral_of = np.array([neutral.get(subj, -1) if subj and expr != "neutral" else -1 for subj, expr in info],
+                          np.int64)
+    return identity, neutral_of
+
+
+def model_stage(ctx: StageContext, res: Resampled, scans: list[Scan] = ()):
+    """Drop template vertices no scan sees, then Procrustes + PCA; with subjects and
+    expressions in ``scans.csv``, the identity model from the neutral scans and an expression
+    model from the expression scans' offsets to their subject's neutral.
+
+    Returns
+    -------
+    model : mmbuild.model.model.Model
+    res : Resampled
+        The registered group on the kept template vertices.
+    """
+    from mmbuild.model.model import add_expression_model, build_model
+
+    cfg = ctx.cfg
+    identity, neutral_of = (subjects_and_expressions(res.names, list(scans)) if scans
+                            else (np.ones(len(res.names), bool), np.full(len(res.names), -1, np.int64)))
+    if identity.sum() < 2:
+        log.warning("only %d neutral scan(s): the identity model is built from every scan", int(identity.sum()))
+        identity = np.ones(len(res.names), bool)
+    keep = res.present[identity].any(axis=0)  # template vertices seen by no scan cannot be modelled
+    if not keep.all():
+        log.warning("dropping %d template vertices missing in every scan", int((~keep).sum()))
+        if cfg.template.mesh:
+            log.warning("the user template loses %d vertices no scan covers; template.npz "
+                        "'source_index' maps the model's vertices to the template's", int((~keep).sum()))
+        template, idx = res.template.subset(keep)
+        res = Resampled(res.names, res.placements, res.shapes[:, idx], res.colors[:, idx], res.present[:, idx],
+                        {k: v[:, idx] for k, v in res.extras.items()}, template, res.template_ids[idx])
+    ids = np.flatnonzero(identity)
+    solver = None
+    if cfg.model.pca == "streamed" or (cfg.model.pca == "auto" and not ctx.in_process and len(ids) >= 100):
+        from mmbuild.model.streamed import StreamedSolver
+
+        solver = StreamedSolver(ctx.paths.cache / "pca", engine=ctx.engine)
+        log.info("PCA over blocks of scans on disk (%s)", solver.folder)
+    model = build_model(res.shapes[ids], res.colors[ids], res.template.faces, mask=res.present[ids],
+                        gpa=cfg.model.gpa, variance_fraction=cfg.model.variance_fraction,
+                        n_components=cfg.model.n_components, landmark_indices=res.template.landmark_indices,
+                        solver=solver)
+    if (neutral_of >= 0).any():
+        model = add_expression_model(model, res.shapes, neutral_of, mask=res.present,
+                                     variance_fraction=cfg.model.variance_fraction)
+    return model, res
+
+
+def export_stage(ctx: StageContext, model, res: Resampled) -> None:
+    """Write the model files, the registered scans and the template (see
+    :mod:`mmbuild.build.cache` for the layout)."""
+    from mmbuild.io import save_mesh_ply
+    from mmbuild.model.export import save_component_meshes, save_model_npz, save_statismo
+
+    paths, template = ctx.paths, res.template
+    save_statismo(paths.model_h5, model, metadata={"builder": "mmbuild", "config": json.dumps(ctx.cfg.to_dict()),
+                                                   "scans": json.dumps(res.names)})
+    save_model_npz(paths.model_npz, model)
+    save_component_meshes(paths.component_meshes, model)
+    corr = paths.correspondence
+    corr.mkdir(exist_ok=True)
+    for j, name in enumerate(res.names):
+        v = res.shapes[j].copy()
+        miss = ~res.present[j]
+        if miss.any():
+            v[miss] = _complete(model, res.shapes[j], res.present[j])[miss]
+        save_mesh_ply(corr / f"{name}.ply", res.placements[j].invert(v), template.faces,
+                      colors=np.nan_to_num(np.where(miss[:, None], model.mean_color, res.colors[j])))
+    reg = {"names": np.array(res.names),
+           "shapes_scan_frame": np.stack([res.placements[j].invert(res.shapes[j]) for j in range(len(res.names))]),
+           "colors": res.colors, "present": res.present, "faces": template.faces}
+    save_npz(corr / "registered.npz", reg)
+    save_npz(paths.template_file, {"pixels": template.pixels, "faces": template.faces,
+                                   "source_index": res.template_ids,
+                                   "landmark_indices": template.landmark_indices
+                                   if template.landmark_indices is not None else np.zeros(0, np.int64),
+                                   "size": np.array(template.size),
+                                   "layout": np.array(json.dumps(ctx.layout.to_dict()))})
+
+
+def _complete(model, shape: np.ndarray, present: np.ndarray) -> np.ndarray:
+    """Fill missing vertices with the model's reconstruction (placed frame)."""
+    proj = model.project(np.nan_to_num(shape), mask=present, align=True)
+    rec = model.instance(proj.alpha)[0]
+    return proj.to_model.inverse().apply(rec)

@@ -1,0 +1,92 @@
+"""The template a build resamples every scan onto: the region of the reference UV image the
+aligned scans cover, or a user's template mesh moved onto the reference landmarks."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from mmbuild.errors import InputError, MmbuildError
+from mmbuild.landmarks import JAW, LEFT_BROW, N_LANDMARKS, RIGHT_BROW
+from mmbuild.uv.layout import UVLayout
+from mmbuild.uv.placement import place
+from mmbuild.uv.resample import Template
+
+__all__ = ["face_region", "template_from_mesh"]
+
+
+def template_from_mesh(path, layout: UVLayout, ref_lm: np.ndarray, size) -> Template:
+    """A user-given template mesh as a :class:`Template` in the reference UV image.
+
+    Parameters
+    ----------
+    path : path-like
+        Mesh file with landmarks (the sidecar convention of :func:`mmbuild.io.find_landmarks`).
+    layout : UVLayout
+    ref_lm : (L, 2) float64
+        Reference landmark pixels.
+    size : (int, int)
+
+    Returns
+    -------
+    Template
+        Landmark indices are the template vertices nearest to its landmarks.
+    """
+    from scipy.spatial import cKDTree
+
+    from mmbuild.align.tps import fit_tps
+    from mmbuild.io import load_mesh
+    from mmbuild.uv.layout import project
+
+    mesh = load_mesh(path)
+    if mesh.landmarks is None or mesh.landmarks.shape[0] != ref_lm.shape[0]:
+        has = "none" if mesh.landmarks is None else mesh.landmarks.shape[0]
+        raise InputError(path, f"a template needs {ref_lm.shape[0]} landmarks (a sidecar landmark file), it has {has}")
+    pl = place(mesh, projection=layout.projection)
+    to_px = lambda x: layout.uv_to_pixel(layout.to_uv(project(pl.apply(x), layout.projection)), size)  # noqa: E731
+    warp = fit_tps(to_px(mesh.landmarks), ref_lm)
+    pixels = warp(to_px(mesh.vertices))
+    _, lm_idx = cKDTree(mesh.vertices).query(mesh.landmarks)
+    return Template(pixels=pixels, faces=mesh.faces, landmark_indices=np.asarray(lm_idx, np.int64),
+                    size=tuple(size))
+
+
+def face_region(covered: np.ndarray, ref_lm: np.ndarray, crop: str = "face", *,
+                 facing: np.ndarray | None = None) -> np.ndarray:
+    """The template region: reference pixels covered by enough scans, cropped by ``crop``
+    (see ``TemplateOptions.region``; ``facing``: pixels whose surface faces the
+    cylinder's side), the largest connected piece with its holes filled where covered."""
+    from scipy import ndimage
+    from scipy.spatial import ConvexHull
+    from skimage.draw import polygon
+
+    h, w = covered.shape
+    lm = np.asarray(ref_lm, dtype=np.float64)
+    height = lm[:, 1].max() - lm[:, 1].min()
+    brows = lm[[*RIGHT_BROW, *LEFT_BROW]] if lm.shape[0] == N_LANDMARKS else lm[lm[:, 1] < np.percentile(lm[:, 1], 20)]
+    forehead = brows - [0.0, 0.45 * height]
+    pts = np.concatenate([lm, forehead])
+    c = pts.mean(0)
+    pts = c + 1.06 * (pts - c)
+    hull = ConvexHull(pts)
+    rr, cc = polygon(pts[hull.vertices, 1], pts[hull.vertices, 0], (h, w))
+    inside = np.zeros((h, w), bool)
+    inside[rr, cc] = True
+    region = covered & inside
+    if crop != "face":
+        # beyond the landmark hull: only surface facing the cylinder's side more than its
+        # axis (a UV pixel end-on spans millimetres and nothing anchors the map there)
+        region = covered & (inside | (True if facing is None else facing))
+    if crop == "shared":
+        # and not under the chin: below the jaw line the landmark TPS only extrapolates
+        # (there the spread measured 3-7 mm on ICT-FaceKit scans)
+        jaw = lm[list(JAW)] if lm.shape[0] == N_LANDMARKS else lm[lm[:, 1] > np.percentile(lm[:, 1], 80)]
+        jaw = jaw[np.argsort(jaw[:, 0])]
+        below_jaw = np.interp(np.arange(w), jaw[:, 0], jaw[:, 1]) + 0.04 * height
+        region &= np.arange(h)[:, None] <= below_jaw[None, :]
+    lab, k = ndimage.label(region)
+    if k == 0:
+        raise MmbuildError("no reference pixel is covered by enough scans to form a template "
+                           "(lower template.coverage)")
+    sizes = np.bincount(lab.ravel())[1:]
+    region = lab == (np.argmax(sizes) + 1)
+    return ndimage.binary_fill_holes(region) & covered
