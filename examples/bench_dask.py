@@ -61,16 +61,25 @@ def _run(args: list) -> dict:
     return json.loads(out.stdout.strip().splitlines()[-1])
 
 
-def pca_cost(n_rows: int, dim: int) -> tuple[float, float]:
-    """Seconds and peak extra MB of :func:`mmbuild.model.pca.pca` on ``(n_rows, dim)`` data."""
-    from mmbuild.model.pca import pca
-
+def _pca_data(n_rows: int, dim: int):
+    """Rank-60 data of the real dimension, a quarter of the scans with a hole of 10 % of it."""
     rng = np.random.default_rng(0)
     basis = rng.standard_normal((60, dim))
     data = rng.standard_normal((n_rows, 60)) @ basis + 0.01 * rng.standard_normal((n_rows, dim))
+    mask = np.ones(data.shape, bool)
+    mask[::4, : dim // 10] = False
+    return data, mask
+
+
+def pca_cost(n_rows: int, dim: int) -> tuple[float, float]:
+    """Seconds and peak extra MB of :func:`mmbuild.model.pca.pca` on ``(n_rows, dim)`` data
+    with holes."""
+    from mmbuild.model.pca import pca
+
+    data, mask = _pca_data(n_rows, dim)
     before = _rss_mb()
     t = time.perf_counter()
-    pca(data, variance_fraction=0.99)
+    pca(data, mask=mask, variance_fraction=0.99)
     return time.perf_counter() - t, max(_rss_mb() - before, 0.0) + data.nbytes / 2 ** 20
 
 
@@ -79,11 +88,7 @@ def streamed_cost(n_rows: int, dim: int, rows_per_block: int = 50) -> tuple[floa
     data with holes, and the memory bound of one of its tasks (two blocks + the subspace), MB."""
     from mmbuild.model.streamed import RowStore, pca_streamed
 
-    rng = np.random.default_rng(0)
-    basis = rng.standard_normal((60, dim))
-    data = rng.standard_normal((n_rows, 60)) @ basis + 0.01 * rng.standard_normal((n_rows, dim))
-    mask = np.ones(data.shape, bool)
-    mask[::4, : dim // 10] = False
+    data, mask = _pca_data(n_rows, dim)
     with tempfile.TemporaryDirectory() as tmp:
         store = RowStore.write(tmp, data, mask, rows_per_block=rows_per_block)
         del data
@@ -136,7 +141,7 @@ def main(argv=None):
         dim = 3 * 28463
         costs = [(n, *pca_cost(n, dim)) for n in args.pca_n]
         streamed = [(n, *streamed_cost(n, dim)) for n in args.pca_n]
-        print("\n| N | in-memory PCA s | in-memory PCA MB | streamed PCA s (1 process, holes) | "
+        print("\n| N (holes in 1/4 of the scans) | in-memory PCA s | in-memory PCA MB | streamed PCA s (1 process) | "
               "streamed: MB per task |")
         print("|---|---|---|---|---|")
         n0, t0, m0 = costs[-1]
