@@ -633,8 +633,9 @@ class Resampled:
     template_ids: np.ndarray
 
 
-def resample_one(ctx: TaskContext, u: Unwrapped, alignment: Alignment, template: Template, extra_names, images):
-    """One scan's aligned UV images sampled at the template vertices.
+def resample_one(ctx: TaskContext, group: str, template: Template, extra_names, u: Unwrapped):
+    """One scan's aligned UV images (its map of the aligned group ``group``) sampled at the
+    template vertices.
 
     Returns
     -------
@@ -643,11 +644,11 @@ def resample_one(ctx: TaskContext, u: Unwrapped, alignment: Alignment, template:
     present : (n,) bool
     placement : mmbuild.uv.placement.Placement
     """
-    im = images(u.scan.name) if images is not None else load_uv_images(ctx.paths.uv_images(u.scan.name))
+    im = load_uv_images(ctx.paths.uv_images(u.scan.name))
     imgs = {"shape": im.shape, "texture": im.texture[:, :, :3]}
     for k in extra_names:
         imgs[k] = im.extras[k]
-    m = np.load(ctx.paths.alignment_map(u.scan.name, alignment.group), allow_pickle=False)
+    m = np.load(ctx.paths.alignment_map(u.scan.name, group), allow_pickle=False)
     vals, pres, _ = resample(m, template, imgs, mask=im.mask)
     if pres.mean() < _MIN_TEMPLATE_SHARE:
         raise InputError(u.scan.label, f"covers only {100 * pres.mean():.1f}% of the template (the other scans: "
@@ -667,8 +668,7 @@ def resample_stage(ctx: StageContext, alignment: Alignment, template: Template) 
     extra_names = sorted(group[0].scan.attributes.keys()) if group[0].scan.attributes is not None else []
     extras = {k: np.full((n, nv), np.nan) for k in extra_names}
     placements, ok = [], np.ones(n, bool)
-    slim = Alignment([], alignment.trusted, alignment.ref_lm, alignment.group, [])  # what a task needs
-    outcomes = ctx.engine.try_map(partial(_resample_task, ctx.task, slim, template, extra_names), group,
+    outcomes = ctx.engine.try_map(partial(resample_one, ctx.task, alignment.group, template, extra_names), group,
                                   desc="resample")
     for j, out in enumerate(outcomes):
         if not out.ok:
@@ -684,10 +684,6 @@ def resample_stage(ctx: StageContext, alignment: Alignment, template: Template) 
     return Resampled([u.scan.name for u, k in zip(group, ok) if k], placements, shapes[ok], colors[ok],
                      present[ok], {k: v[ok] for k, v in extras.items()}, template,
                      np.arange(template.n_vertices))
-
-
-def _resample_task(ctx: TaskContext, alignment: Alignment, template: Template, extra_names, u: Unwrapped):
-    return resample_one(ctx, u, alignment, template, extra_names, None)
 
 
 # --------------------------------------------------------------------------------------

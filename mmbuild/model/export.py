@@ -209,35 +209,23 @@ def save_statismo(path, model: Model, *, metadata: dict | None = None) -> Path:
                 _write_string(g, "modelType", kind)
                 _write_string(g, "modelPath", where)
 
-            k = model.n_shape_components
-            _write_part(f.create_group("shape"),
-                        mean=model.mean_shape.reshape(3 * n),
-                        basis=model.shape_components.reshape(k, 3 * n).T,
-                        variances=model.shape_variances, noise=model.shape_noise_variance,
-                        points=model.mean_shape, cells=model.faces,
-                        representer=_SHAPE_REPRESENTER,
-                        builder_parameters=params(model.shape_noise_variance, k),
-                        data_info=info, build_time=build_time, colorspace=None)
+            # (group, mean, components, variances, noise, representer, colour space); the
+            # expression part is the Basel Face Model 2017 layout: offsets added to the shape
+            parts = [("shape", model.mean_shape, model.shape_components, model.shape_variances,
+                      model.shape_noise_variance, _SHAPE_REPRESENTER, None)]
             if model.has_color:
-                kc = model.n_color_components
-                _write_part(f.create_group("color"),
-                            mean=model.mean_color.reshape(3 * n),
-                            basis=model.color_components.reshape(kc, 3 * n).T,
-                            variances=model.color_variances, noise=model.color_noise_variance,
-                            points=model.mean_shape, cells=model.faces,
-                            representer=_COLOR_REPRESENTER,
-                            builder_parameters=params(model.color_noise_variance, kc),
-                            data_info=info, build_time=build_time, colorspace="RGB")
-            if model.has_expression:  # the Basel Face Model 2017 layout: offsets added to the shape
-                ke = model.n_expression_components
-                _write_part(f.create_group("expression"),
-                            mean=model.expression_mean.reshape(3 * n),
-                            basis=model.expression_components.reshape(ke, 3 * n).T,
-                            variances=model.expression_variances, noise=model.expression_noise_variance,
-                            points=model.mean_shape, cells=model.faces,
-                            representer=_SHAPE_REPRESENTER,
-                            builder_parameters=params(model.expression_noise_variance, ke),
-                            data_info=info, build_time=build_time, colorspace=None)
+                parts.append(("color", model.mean_color, model.color_components, model.color_variances,
+                              model.color_noise_variance, _COLOR_REPRESENTER, "RGB"))
+            if model.has_expression:
+                parts.append(("expression", model.expression_mean, model.expression_components,
+                              model.expression_variances, model.expression_noise_variance, _SHAPE_REPRESENTER,
+                              None))
+            for name, mean, comps, var, noise, representer, colorspace in parts:
+                k = comps.shape[0]
+                _write_part(f.create_group(name), mean=mean.reshape(3 * n), basis=comps.reshape(k, 3 * n).T,
+                            variances=var, noise=noise, points=model.mean_shape, cells=model.faces,
+                            representer=representer, builder_parameters=params(noise, k),
+                            data_info=info, build_time=build_time, colorspace=colorspace)
 
             meta = f.create_group("metadata")
             ours = meta.create_group("mmbuild")
