@@ -1,8 +1,9 @@
 """04 — Fit a built morphable model to a new scan.
 
-Builds a small model from synthetic faces (or reuses the build folder given with --model), then
-fits it to a held-out face: the scan is registered like the training scans (placement, unwrap,
-landmark TPS, resampling) and projected onto the model's shape and colour components.
+Builds a small model from synthetic faces, then fits it to a held-out face by robust ICP under the
+model prior (:func:`mmbuild.model.icp.fit_surface`: pose, shape and colour coefficients, the
+landmark term, holes and the scan's rim rejected), and compares it with the UV fit (the scan
+registered like the training scans, then projected onto the model).
 
     python examples/04_fit_a_model.py --out out/04
 """
@@ -14,6 +15,7 @@ import numpy as np
 
 from mmbuild.datasets import synth
 from mmbuild.model.fit import fit_scan, load_reference
+from mmbuild.model.icp import fit_surface
 from mmbuild.mesh import closest_points
 from mmbuild.build import BuildConfig, build
 
@@ -32,14 +34,15 @@ def main(argv=None):
     rng = np.random.default_rng(1234)
     scan = synth.make_face(identity=rng.standard_normal(synth.N_IDENTITY), n_vertices=nv,
                            pose="random", seed=1234).mesh
-    fit = fit_scan(res.model, load_reference(args.out), scan)
-    c, _, _ = closest_points(scan.vertices, scan.faces, fit.vertices[fit.present])
-    d = np.linalg.norm(c - fit.vertices[fit.present], axis=1)
+    fit = fit_surface(res.model, scan)
+    uv = fit_scan(res.model, load_reference(args.out), scan)
     print(f"fitted {res.model.n_shape_components} shape components to a held-out face: "
           f"alpha = {np.round(fit.alpha[:5], 2)}...")
-    print(f"distance of the fitted model to the scan surface: median {np.median(d):.2f} mm, "
-          f"95th percentile {np.percentile(d, 95):.2f} mm")
-
+    for label, v in (("robust ICP", fit.vertices), ("UV registration", uv.vertices[uv.present])):
+        c, _, _ = closest_points(scan.vertices, scan.faces, v)
+        d = np.linalg.norm(c - v, axis=1)
+        print(f"{label}: distance of the fitted model to the scan surface: median {np.median(d):.2f} mm, "
+              f"95th percentile {np.percentile(d, 95):.2f} mm")
 
 if __name__ == "__main__":
     main()

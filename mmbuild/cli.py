@@ -4,7 +4,7 @@
     mmbuild synth -o OUT [-n 5] [--vertices 30000]   # write built-in synthetic scans
     mmbuild build SCANS_DIR -o OUT [--config build.toml]
     mmbuild correspond SCANS_DIR -o OUT              # functional-map landmarks
-    mmbuild fit MODEL_DIR SCAN... -o OUT              # fit a built model to new scans
+    mmbuild fit MODEL_DIR SCAN... -o OUT              # fit a built model to new scans (robust ICP)
     mmbuild demo -o OUT                              # synthetic scans -> model
     mmbuild bench [--quick]                          # timing table of every stage
 """
@@ -256,29 +256,36 @@ def _cmd_correspond(args) -> int:
 
 
 def _cmd_fit(args) -> int:
-    """Fit a built model to new landmarked scans."""
+    """Fit a built model to new scans (robust ICP under the model prior)."""
     import numpy as np
 
     from mmbuild.errors import SCAN_FAULTS
     from mmbuild.io import load_mesh, save_json, save_mesh_ply
     from mmbuild.io.checks import check_scan
     from mmbuild.model.export import load_statismo
-    from mmbuild.model.fit import fit_scan, load_reference
+    from mmbuild.model.fit import load_reference
+    from mmbuild.model.icp import fit_surface
+    from mmbuild.report import fit_renders, write_fit_report
     from mmbuild.uv.rasterise import UVRasteriser
 
     model_dir = Path(args.model_dir)
     if not model_dir.is_dir():
         raise InputError(model_dir, "is not a build output folder")
     model = load_statismo(model_dir / "model.h5")
-    ref = load_reference(model_dir)
+    lm_idx = model.landmark_indices
+    if lm_idx is None and (model_dir / "template.npz").is_file():
+        lm_idx = load_reference(model_dir).template.landmark_indices
     out = output_folder(args.output)
-    failed = []
+    failed, rows = [], []
     scans = mesh_paths(args.scans)
     with UVRasteriser() as rast:
         for p in _progress(scans, "fit", quiet=args.quiet):
             try:
                 mesh = check_scan(load_mesh(p, texture=args.texture), n_landmarks=68, units=args.units)[0]
-                res = fit_scan(model, ref, mesh, rasteriser=rast, min_coverage=args.min_coverage)
+                if args.ignore_landmarks:
+                    mesh = mesh.replace(landmarks=None)
+                res = fit_surface(model, mesh, landmark_indices=lm_idx, refine=args.refine,
+                                  landmark_sigma=args.landmark_sigma, min_coverage=args.min_coverage)
             except SCAN_FAULTS as exc:
                 log.error("skipping %s", exc if str(p) in str(exc) else f"{p}: {exc}")
                 failed.append({"scan": str(p), "error": str(exc)})
@@ -286,12 +293,20 @@ def _cmd_fit(args) -> int:
             stem = Path(p).stem
             cols = None if res.colors is None else np.clip(res.colors, 0, 1)
             save_mesh_ply(out / f"{stem}.fit.ply", res.vertices, model.faces, colors=cols)
+            if res.refined is not None:
+                save_mesh_ply(out / f"{stem}.refined.ply", res.refined, model.faces, colors=cols)
+            rows.append(fit_renders(model, mesh.replace(name=stem), res, out / "renders", rasteriser=rast))
             save_json(out / f"{stem}.fit.json", {
-                "scan": str(p), "rms_mm": res.rms, "coverage": float(res.present.mean()),
-                "alpha": res.alpha.tolist(), "beta": None if res.beta is None else res.beta.tolist()})
-            print(f"{p}: rms {res.rms:.3f} mm (fitted model to registered scan), "
-                  f"{100 * res.present.mean():.1f}% of the template covered")
+                "scan": str(p), "rms_mm": res.rms, "mean_distance_mm": res.mean_distance,
+                "coverage": res.coverage, "landmark_rms_mm": res.landmark_rms, "iterations": res.iterations,
+                "rotation": res.pose.rotation.tolist(), "scale": res.pose.scale,
+                "translation": res.pose.translation.tolist(), "alpha": res.alpha.tolist(),
+                "gamma": res.gamma.tolist(), "beta": None if res.beta is None else res.beta.tolist()})
+            print(f"{p}: rms {res.rms:.3f} mm to the scan surface, {100 * res.coverage:.1f}% of the model "
+                  "matched" + ("" if res.landmark_rms is None else f", landmarks {res.landmark_rms:.2f} mm"))
     write_failed(out, failed)
+    page = write_fit_report(out, rows, failed)
+    print(f"fits of {len(rows)} scan(s): {page}")
     return 0 if not failed else 1
 
 
@@ -299,17 +314,21 @@ def _cmd_evaluate(args) -> int:
     """Compactness, generalisation and specificity of a built model -> metrics.json."""
     from mmbuild.io import save_json
     from mmbuild.model.evaluate import evaluate_build
+    from mmbuild.report import metrics_png
 
     m = evaluate_build(args.model_dir, max_components=args.max_components, n_samples=args.samples)
     out = output_folder(args.output or args.model_dir)
     save_json(out / "metrics.json", m.to_dict())
+    metrics_png(m.to_dict(), out / "metrics.png")
     s = m.shape
     print(f"{m.n_scans} scans, {100 * m.vertex_share:.0f}% of the template in every scan; shape, k = 1..{s.k[-1]}:")
     for k in sorted({1, min(5, int(s.k[-1])), int(s.k[-1])}):
         i = k - 1
         print(f"  k={k}: compactness {s.compactness[i]:.3f}, generalisation {s.generalisation[i]:.3f} mm, "
               f"specificity {s.specificity[i]:.3f} mm")
-    print(f"-> {out / 'metrics.json'}")
+    if m.texture_consistency:
+        print(f"  texture consistency (colour variance within a subject): {m.texture_consistency['mean']:.2e}")
+    print(f"-> {out / 'metrics.json'}, {out / 'metrics.png'}")
     return 0
 
 
@@ -562,15 +581,20 @@ def build_parser() -> argparse.ArgumentParser:
     co.add_argument("--all", action="store_true", help="also map the other landmarked scans")
     co.set_defaults(func=_cmd_correspond)
 
-    ft = command("fit", "fit a built model to new landmarked scans")
+    ft = command("fit", "fit a built model to new scans (robust ICP under the model prior)")
     ft.add_argument("model_dir", type=Path, help="a build output folder (model.h5 + template.npz)")
-    ft.add_argument("scans", nargs="+", type=Path, help="landmarked scan files")
+    ft.add_argument("scans", nargs="+", type=Path, help="scan files (their landmarks are used when present)")
+    ft.add_argument("--refine", action="store_true", help="dense non-rigid refinement beyond the model's span")
+    ft.add_argument("--landmark-sigma", dest="landmark_sigma", type=_number(0.01, 100), default=2.0,
+                    help="expected landmark error (mm): weight of the landmark term")
+    ft.add_argument("--ignore-landmarks", dest="ignore_landmarks", action="store_true",
+                    help="fit by the surface alone")
     ft.add_argument("-o", "--output", type=Path, required=True, help="output folder")
     ft.add_argument("--texture", type=Path, default=None, help="texture image for scans without one")
     ft.add_argument("--units", choices=("mm", "auto"), default="mm",
                     help="mm: refuse a scan not in millimetres; auto: rescale it")
     ft.add_argument("--min-coverage", dest="min_coverage", type=_number(0, 1), default=0.3,
-                    help="smallest fraction of the template a scan must cover to be fitted")
+                    help="smallest fraction of the model that must find the scan surface")
     ft.set_defaults(func=_cmd_fit)
 
     ev = command("evaluate", "compactness, generalisation and specificity of a built model")

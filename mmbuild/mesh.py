@@ -17,7 +17,7 @@ import numpy as np
 
 from mmbuild.errors import InputError
 
-__all__ = ['TexturedMesh', 'check_mesh', 'vertex_normals', 'face_normals']
+__all__ = ['TexturedMesh', 'check_mesh', 'vertex_normals', 'face_normals', 'SurfaceQuery', 'closest_points']
 
 
 @dataclass(frozen=True, eq=False)
@@ -266,12 +266,65 @@ def _closest_on_triangles(p, a, b, c):
     return np.nan_to_num(bary, nan=1 / 3)
 
 
-def closest_points(vertices: np.ndarray, faces: np.ndarray, points: np.ndarray, *, candidates: int = 24):
-    """Closest points on a triangle mesh surface.
+class SurfaceQuery:
+    """Closest points on one triangle mesh, for many queries (the search tree is built once).
 
-    Candidate faces are those whose centroids are nearest to each query
-    (``candidates`` of them); exact on reasonably uniform meshes, where the
-    nearest face is always among the nearest centroids.
+    Candidate faces are those whose centroids are nearest to each query (``candidates``
+    of them); exact on reasonably uniform meshes, where the nearest face is always among
+    the nearest centroids.
+
+    Parameters
+    ----------
+    vertices : (n, 3) float64
+    faces : (m, 3) int64
+    """
+
+    def __init__(self, vertices: np.ndarray, faces: np.ndarray):
+        from scipy.spatial import cKDTree
+
+        self.vertices = np.asarray(vertices, dtype=np.float64)
+        self.faces = np.asarray(faces, dtype=np.int64)
+        self._tree = cKDTree(self.vertices[self.faces].mean(1))
+
+    def closest(self, points: np.ndarray, *, candidates: int = 24):
+        """Closest surface points.
+
+        Parameters
+        ----------
+        points : (p, 3) float64
+        candidates : int
+
+        Returns
+        -------
+        closest : (p, 3) float64
+        face : (p,) int64
+        bary : (p, 3) float64
+            Barycentric coordinates of ``closest`` in ``face``.
+        """
+        v, f = self.vertices, self.faces
+        q = np.asarray(points, dtype=np.float64)
+        if q.ndim != 2 or q.shape[1] != 3:
+            raise ValueError(f"points must have shape (p, 3), got {q.shape}")
+        k = int(min(candidates, len(f)))
+        _, cand = self._tree.query(q, k=k)
+        cand = cand.reshape(len(q), k)
+        best_d = np.full(len(q), np.inf)
+        best_f = np.zeros(len(q), np.int64)
+        best_b = np.zeros((len(q), 3))
+        for j in range(k):
+            fi = cand[:, j]
+            tri = v[f[fi]]
+            b = _closest_on_triangles(q, tri[:, 0], tri[:, 1], tri[:, 2])
+            x = (b[:, :, None] * tri).sum(1)
+            d = ((x - q) ** 2).sum(1)
+            better = d < best_d
+            best_d[better], best_f[better], best_b[better] = d[better], fi[better], b[better]
+        closest = (best_b[:, :, None] * v[f[best_f]]).sum(1)
+        return closest, best_f, best_b
+
+
+def closest_points(vertices: np.ndarray, faces: np.ndarray, points: np.ndarray, *, candidates: int = 24):
+    """Closest points on a triangle mesh surface (one query; see :class:`SurfaceQuery`).
 
     Parameters
     ----------
@@ -287,26 +340,7 @@ def closest_points(vertices: np.ndarray, faces: np.ndarray, points: np.ndarray, 
     bary : (p, 3) float64
         Barycentric coordinates of ``closest`` in ``face``.
     """
-    from scipy.spatial import cKDTree
-
-    v = np.asarray(vertices, dtype=np.float64)
-    f = np.asarray(faces, dtype=np.int64)
     q = np.asarray(points, dtype=np.float64)
     if q.ndim != 2 or q.shape[1] != 3:
         raise ValueError(f"points must have shape (p, 3), got {q.shape}")
-    k = int(min(candidates, len(f)))
-    _, cand = cKDTree(v[f].mean(1)).query(q, k=k)
-    cand = cand.reshape(len(q), k)
-    best_d = np.full(len(q), np.inf)
-    best_f = np.zeros(len(q), np.int64)
-    best_b = np.zeros((len(q), 3))
-    for j in range(k):
-        fi = cand[:, j]
-        tri = v[f[fi]]
-        b = _closest_on_triangles(q, tri[:, 0], tri[:, 1], tri[:, 2])
-        x = (b[:, :, None] * tri).sum(1)
-        d = ((x - q) ** 2).sum(1)
-        better = d < best_d
-        best_d[better], best_f[better], best_b[better] = d[better], fi[better], b[better]
-    closest = (best_b[:, :, None] * v[f[best_f]]).sum(1)
-    return closest, best_f, best_b
+    return SurfaceQuery(vertices, faces).closest(q, candidates=candidates)

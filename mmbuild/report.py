@@ -21,9 +21,10 @@ import numpy as np
 
 from mmbuild.errors import InputError
 from mmbuild.io import load_image, save_text, write_image
+from mmbuild.io.files import atomic_path
 from mmbuild.uv.rasterise import load_shader
 
-__all__ = ["write_report", "WEBGL_SHADERS"]
+__all__ = ["write_report", "metrics_png", "fit_renders", "write_fit_report", "WEBGL_SHADERS"]
 
 log = logging.getLogger(__name__)
 
@@ -149,30 +150,49 @@ def _contact_sheet(build_dir: Path, model, folder: Path, rasteriser) -> list:
     return rows
 
 
-def _metrics_svg(metrics: dict) -> str:
-    """Inline SVG plots of the shape metrics against the number of components."""
-    shape = metrics.get("shape") or {}
-    k = shape.get("k") or []
-    if not k:
-        return ""
-    out = []
-    for key, label in (("compactness", "compactness"), ("generalisation", "generalisation (mm)"),
-                       ("specificity", "specificity (mm)")):
-        y = np.asarray(shape.get(key) or [], np.float64)
-        if y.size != len(k) or not np.isfinite(y).all():
-            continue
-        w, h, pad = 260, 160, 32
-        lo, hi = (0.0, 1.0) if key == "compactness" else (0.0, float(y.max()) * 1.1 or 1.0)
-        xs = pad + (np.arange(len(k)) / max(len(k) - 1, 1)) * (w - 2 * pad)
-        ys = h - pad - (y - lo) / (hi - lo) * (h - 2 * pad)
-        pts = " ".join(f"{a:.1f},{b:.1f}" for a, b in zip(xs, ys))
-        out.append(f'<figure><svg width="{w}" height="{h}" role="img" aria-label="{label}">'
-                   f'<rect x="{pad}" y="{pad}" width="{w - 2 * pad}" height="{h - 2 * pad}" fill="none" stroke="#bbb"/>'
-                   f'<polyline points="{pts}" fill="none" stroke="#b33" stroke-width="2"/>'
-                   f'<text x="{pad}" y="{h - 8}" font-size="11">k = {k[0]} … {k[-1]}</text>'
-                   f'<text x="{pad}" y="20" font-size="11">{hi:.3g}</text></svg>'
-                   f'<figcaption>{html.escape(label)}</figcaption></figure>')
-    return "".join(out)
+def metrics_png(metrics: dict, path) -> Path | None:
+    """Plot the metrics of :func:`mmbuild.model.evaluate.evaluate_build` (its ``to_dict()``) as a
+    PNG with matplotlib: compactness, generalisation and specificity against the number of
+    components, shape and (when present) colour in one row each.
+
+    Parameters
+    ----------
+    metrics : dict
+    path : path-like
+        The PNG (written atomically).
+
+    Returns
+    -------
+    pathlib.Path or None
+        None when ``metrics`` holds no curves.
+    """
+    import matplotlib
+
+    matplotlib.use("Agg", force=True)
+    from matplotlib.figure import Figure
+
+    parts = [(name, unit, metrics.get(name)) for name, unit in (("shape", "mm"), ("color", "rgb"))]
+    parts = [(n, u, d) for n, u, d in parts if d and d.get("k")]
+    if not parts:
+        return None
+    fig = Figure(figsize=(10.5, 3.0 * len(parts)), dpi=100, layout="constrained")
+    axes = fig.subplots(len(parts), 3, squeeze=False)
+    for row, (name, unit, d) in enumerate(parts):
+        k = np.asarray(d["k"])
+        for col, (key, label) in enumerate((("compactness", "compactness"),
+                                            (f"generalisation_{unit}", f"generalisation ({unit})"),
+                                            (f"specificity_{unit}", f"specificity ({unit})"))):
+            ax = axes[row, col]
+            ax.plot(k, d.get(key) or np.full(len(k), np.nan), "o-", color="#b33", ms=3)
+            ax.set_xlabel("components k")
+            ax.set_title(f"{name}: {label}", fontsize=10)
+            ax.grid(alpha=0.3)
+            if key == "compactness":
+                ax.set_ylim(0, 1.02)
+    path = Path(path)
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, format="png")
+    return path
 
 
 _STYLE = """
@@ -253,8 +273,11 @@ def write_report(build_dir, *, out=None, n_components: int = 8, rasteriser=None)
              "<h2>Mean and main modes</h2>"]
     parts += [f'<figure><img src="{e(src)}" width=192 alt="{e(cap)}"><figcaption>{e(cap)}</figcaption></figure>'
               for src, cap in renders]
-    if metrics:
-        parts.append("<h2>Metrics</h2>" + _metrics_svg(metrics))
+    if metrics and metrics_png(metrics, out / "metrics.png") is not None:
+        tc = metrics.get("texture_consistency")
+        parts.append('<h2>Metrics</h2><img src="metrics.png" alt="model metrics" width=840>'
+                     + (f"<p>texture consistency (mean colour variance over each subject's scans, "
+                        f"\"Functional Faces\" Table 1): {tc['mean']:.2e}</p>" if tc else ""))
     if sheet:
         parts.append(f"<h2>Scans ({len(sheet)})</h2><table><tr><th>scan</th><th>UV texture</th><th>aligned</th>"
                      "<th>distance to the model's reconstruction (0–3 mm)</th><th>RMS (mm)</th></tr>")
@@ -283,3 +306,83 @@ def write_report(build_dir, *, out=None, n_components: int = 8, rasteriser=None)
     save_text(page, "\n".join(parts) + "\n")
     log.info("report: %s", page)
     return page
+
+
+def fit_renders(model, mesh, fit, folder, *, rasteriser=None, size: int = 256) -> dict:
+    """Renders of one fit (:func:`mmbuild.model.icp.fit_surface`), in the model's frame.
+
+    Writes ``NAME.fit.png``: the scan, the fitted model (with its colours) and the fit coloured
+    by its distance to the scan surface (blue 0 to red 3 mm; grey: no surface to match).
+
+    Parameters
+    ----------
+    model : mmbuild.model.model.Model
+    mesh : mmbuild.mesh.TexturedMesh
+        The scan that was fitted.
+    fit : mmbuild.model.icp.SurfaceFit
+    folder : path-like
+    rasteriser : mmbuild.uv.rasterise.UVRasteriser, optional
+    size : int
+        Side of each of the three panels (pixels).
+
+    Returns
+    -------
+    dict
+        ``{"name", "image", "rms_mm", "mean_mm", "coverage", "landmark_rms_mm", "max_abs_alpha"}``
+        (the image path relative to ``folder``'s parent).
+    """
+    from mmbuild.uv.render import render_mesh
+
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    to_model = fit.pose.inverse()
+    v = fit.refined if fit.refined is not None else fit.vertices
+    scan_col = mesh.vertex_colors if mesh.vertex_colors is not None else None
+    panels = [render_mesh(to_model.apply(mesh.vertices), mesh.faces, scan_col, size=size, rasteriser=rasteriser),
+              render_mesh(to_model.apply(v), model.faces, None if fit.colors is None else np.clip(fit.colors, 0, 1),
+                          size=size, rasteriser=rasteriser),
+              render_mesh(to_model.apply(v), model.faces, _heat(fit.residual, 3.0), size=size, rasteriser=rasteriser)]
+    img = np.concatenate([p[..., :3] for p in panels], axis=1)
+    write_image(folder / f"{mesh.name}.fit.png", img)
+    a = np.abs(fit.alpha)
+    return {"name": mesh.name, "image": f"{folder.name}/{mesh.name}.fit.png", "rms_mm": fit.rms,
+            "mean_mm": fit.mean_distance, "coverage": fit.coverage, "landmark_rms_mm": fit.landmark_rms,
+            "max_abs_alpha": float(a.max()) if a.size else 0.0}
+
+
+def write_fit_report(out, rows: list, failed: list) -> Path:
+    """``OUT/index.html`` for a batch of fits: each scan's renders and numbers, and the refusals.
+
+    Parameters
+    ----------
+    out : path-like
+    rows : list of dict
+        From :func:`fit_renders`.
+    failed : list of dict
+        ``{"scan", "error"}`` per scan that was not fitted.
+
+    Returns
+    -------
+    pathlib.Path
+    """
+    out = Path(out)
+    e = html.escape
+    parts = [f"<!doctype html><html lang=en><head><meta charset=utf-8><title>mmbuild fits ({len(rows)})</title>"
+             f"<style>{_STYLE}</style></head><body><h1>Fits of the model to {len(rows)} scan(s)</h1>",
+             "<p>Each row: the scan, the fitted model, and the fit coloured by its distance to the scan "
+             "(blue 0 – red 3 mm; grey: no scan surface there).</p><table><tr><th>scan</th><th>renders</th>"
+             "<th>RMS (mm)</th><th>mean (mm)</th><th>matched</th><th>landmarks (mm)</th><th>max |α| (σ)</th></tr>"]
+    for r in rows:
+        lm = "–" if r["landmark_rms_mm"] is None else f"{r['landmark_rms_mm']:.2f}"
+        parts.append(f'<tr><td>{e(r["name"])}</td><td><img src="{e(r["image"])}" alt="{e(r["name"])} fit"></td>'
+                     f"<td>{r['rms_mm']:.2f}</td><td>{r['mean_mm']:.2f}</td><td>{100 * r['coverage']:.0f}%</td>"
+                     f"<td>{lm}</td><td>{r['max_abs_alpha']:.1f}</td></tr>")
+    parts.append(f"</table><h2>Not fitted ({len(failed)})</h2>")
+    parts.append("<table><tr><th>scan</th><th>why</th></tr>" + "".join(
+        f"<tr><td>{e(str(f.get('scan')))}</td><td>{e(str(f.get('error')))}</td></tr>" for f in failed) + "</table>"
+        if failed else "<p>none</p>")
+    parts.append("</body></html>")
+    page = out / "index.html"
+    save_text(page, "\n".join(parts) + "\n")
+    return page
+

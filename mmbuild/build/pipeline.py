@@ -159,7 +159,7 @@ def build(scans, out, config: BuildConfig | None = None, *, attributes=None, pro
     with _stage("model", timings):
         model, registered = model_stage(ctx, registered, scan_list)
     with _stage("export", timings):
-        export_stage(ctx, model, registered)
+        export_stage(ctx, model, registered, scan_list)
     ctx.faults.write()
     save_json(paths.out / "timings.json", timings)
     with _stage("report", timings):

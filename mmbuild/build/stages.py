@@ -39,7 +39,7 @@ from mmbuild.uv.scan import load_uv_images, save_uv_images, unwrap_scan
 
 __all__ = ["Scan", "FaultLog", "StageContext", "Unwrapped", "Alignment", "Resampled",
            "resolve_scans", "correspond_stage", "unwrap_one", "unwrap_stage", "align_stage", "template_stage",
-           "resample_one", "resample_stage", "model_stage", "export_stage"]
+           "resample_one", "resample_stage", "scan_subjects", "model_stage", "export_stage"]
 
 log = logging.getLogger(__name__)
 
@@ -690,6 +690,18 @@ def resample_stage(ctx: StageContext, alignment: Alignment, template: Template) 
 # stage 5: model and export
 # --------------------------------------------------------------------------------------
 
+def scan_subjects(names: list, scans: list[Scan]) -> list[tuple[str, str]]:
+    """``(subject, expression)`` of each named scan from the ``subject`` and ``expression``
+    columns of ``scans.csv`` (empty strings where a scan has none; the expression lower-case)."""
+    by_name = {s.name: s for s in scans}
+    info = []
+    for name in names:
+        src = by_name[name].source if name in by_name else None
+        extra = getattr(src, "extra", None) or {}
+        info.append(((extra.get("subject") or "").strip(), (extra.get("expression") or "").strip().lower()))
+    return info
+
+
 def subjects_and_expressions(names: list, scans: list[Scan]):
     """Which registered scans are neutral, and each expression scan's neutral, from the
     ``subject`` and ``expression`` columns of ``scans.csv`` (``neutral`` marks a subject's
@@ -702,11 +714,7 @@ def subjects_and_expressions(names: list, scans: list[Scan]):
     neutral_of : (N,) int64
         The index of each expression scan's neutral scan, -1 for the others.
     """
-    by_name = {s.name: s for s in scans}
-    info = []
-    for name in names:
-        extra = getattr(by_name[name].source, "extra", None) or {}
-        info.append(((extra.get("subject") or "").strip(), (extra.get("expression") or "").strip().lower()))
+    info = scan_subjects(names, scans)
     n = len(names)
     if not any(subj for subj, _ in info):
         return np.ones(n, bool), np.full(n, -1, np.int64)
@@ -768,9 +776,9 @@ def model_stage(ctx: StageContext, res: Resampled, scans: list[Scan] = ()):
     return model, res
 
 
-def export_stage(ctx: StageContext, model, res: Resampled) -> None:
-    """Write the model files, the registered scans and the template (see
-    :mod:`mmbuild.build.cache` for the layout)."""
+def export_stage(ctx: StageContext, model, res: Resampled, scans: list[Scan] = ()) -> None:
+    """Write the model files, the registered scans (with their ``scans.csv`` subjects and
+    expressions) and the template (see :mod:`mmbuild.build.cache` for the layout)."""
     from mmbuild.io import save_mesh_ply
     from mmbuild.model.export import save_component_meshes, save_model_npz, save_statismo
 
@@ -791,6 +799,9 @@ def export_stage(ctx: StageContext, model, res: Resampled) -> None:
     reg = {"names": np.array(res.names),
            "shapes_scan_frame": np.stack([res.placements[j].invert(res.shapes[j]) for j in range(len(res.names))]),
            "colors": res.colors, "present": res.present, "faces": template.faces}
+    info = scan_subjects(res.names, list(scans))
+    reg["subjects"] = np.array([subj for subj, _ in info], dtype=str)
+    reg["expressions"] = np.array([expr for _, expr in info], dtype=str)
     save_npz(corr / "registered.npz", reg)
     save_npz(paths.template_file, {"pixels": template.pixels, "faces": template.faces,
                                    "source_index": res.template_ids,

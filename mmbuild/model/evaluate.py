@@ -26,7 +26,7 @@ import numpy as np
 from mmbuild.errors import InputError
 
 __all__ = ["MetricCurves", "ModelMetrics", "compactness", "evaluate_build", "generalisation", "specificity",
-           "metric_curves"]
+           "metric_curves", "texture_consistency"]
 
 log = logging.getLogger(__name__)
 
@@ -41,10 +41,18 @@ def _points(a: np.ndarray, name: str) -> np.ndarray:
 
 
 def _svd(X: np.ndarray):
-    """Mean, orthonormal components (rows) and variances of the rows of ``X`` (N, d)."""
+    """Mean, orthonormal components (rows) and variances of the rows of ``X`` (N, d), from the
+    N x N Gram matrix (N << d for registered meshes: N^2 d work instead of an SVD of X)."""
+    N = len(X)
     mean = X.mean(0)
-    U, s, Vt = np.linalg.svd(X - mean, full_matrices=False)
-    return mean, Vt, s ** 2 / max(len(X) - 1, 1)
+    A = X - mean
+    w, U = np.linalg.eigh(A @ A.T)
+    order = np.argsort(w)[::-1]
+    w, U = w[order], U[:, order]
+    keep = w > 1e-12 * max(w[0], 1e-300)
+    w, U = w[keep], U[:, keep]
+    Vt = (U.T @ A) / np.sqrt(w)[:, None]
+    return mean, Vt, w / max(N - 1, 1)
 
 
 def compactness(data: np.ndarray, ks) -> np.ndarray:
@@ -61,17 +69,24 @@ def compactness(data: np.ndarray, ks) -> np.ndarray:
     (len(ks),) float64
     """
     X = _points(data, "data").reshape(len(data), -1)
-    _, _, var = _svd(X)
+    A = X - X.mean(0)
+    var = np.clip(np.linalg.eigvalsh(A @ A.T)[::-1], 0.0, None)
     cum = np.cumsum(var) / max(var.sum(), 1e-300)
     return np.array([cum[min(k, len(cum)) - 1] for k in ks])
 
 
-def _mean_distance(a: np.ndarray, b: np.ndarray) -> float:
-    return float(np.linalg.norm((a - b).reshape(-1, 3), axis=1).mean())
+def _row_distances(D: np.ndarray) -> np.ndarray:
+    """Mean per-vertex length of each row of ``D`` (r, 3 n), xyz interleaved."""
+    sq = np.square(D).reshape(len(D), -1, 3)
+    return np.sqrt(sq.sum(2)).mean(1, dtype=np.float64)
 
 
 def generalisation(data: np.ndarray, ks) -> np.ndarray:
     """Leave-one-out reconstruction error with ``k`` components (mean per-vertex distance).
+
+    Each left-out scan is reconstructed by the PCA of the other ``N - 1``; every PCA comes from
+    the one Gram matrix of all scans (centred on the others' mean), and the reconstructions for
+    all ``k`` at once as one product with the data.
 
     Parameters
     ----------
@@ -89,18 +104,39 @@ def generalisation(data: np.ndarray, ks) -> np.ndarray:
     ks = [int(k) for k in ks]
     if max(ks) > N - 2:
         raise InputError("ks", f"at most N - 2 = {N - 2} components for {N} scans, got {max(ks)}")
+    K = max(ks)
+    G = X @ X.T
+    total = X.sum(0)
     err = np.zeros((N, len(ks)))
+    M = N - 1
     for i in range(N):
-        mean, V, _ = _svd(np.delete(X, i, axis=0))
-        c = V[: max(ks)] @ (X[i] - mean)
-        for j, k in enumerate(ks):
-            rec = mean + c[:k] @ V[:k]
-            err[i, j] = _mean_distance(rec, X[i])
+        o = np.delete(np.arange(N), i)
+        Go = G[np.ix_(o, o)]
+        J = np.eye(M) - 1.0 / M
+        w, U = np.linalg.eigh(J @ Go @ J)  # Gram of the others, centred
+        order = np.argsort(w)[::-1][:K]
+        w, U = np.clip(w[order], 1e-300, None), U[:, order]
+        # A (x_i - m) for the centred others A = O - m, from G alone
+        b = J @ (G[o, i] - Go.mean(1))
+        c = (U.T @ b) / w  # coefficient of x_i on component j, divided by its singular value
+        # residual_k = (x_i - m) - A^T sum_{j<=k} u_j c_j: all k as rows of one product with X
+        Wk = np.cumsum((U * c[None, :]).T, axis=0)  # (K, M): row k-1 = sum_{j<=k} c_j u_j
+        Wk = Wk[[k - 1 for k in ks]]
+        Wf = np.zeros((len(ks), N))
+        Wf[:, o] = Wk - Wk.mean(1, keepdims=True)  # A^T w = O^T (J w)
+        m = (total - X[i]) / M
+        R = (X[i] - m)[None, :] - Wf @ X
+        err[i] = _row_distances(R)
     return err.mean(0)
 
 
 def specificity(data: np.ndarray, ks, *, n_samples: int = 200, seed: int = 0) -> np.ndarray:
     """Mean distance of random model instances to their nearest training scan.
+
+    The nearest training scans are found by Euclidean distance in the model's coordinates
+    (exact: the training scans lie in the span of the full model); the mean per-vertex
+    distance is then taken to the nearest of the closest three (the mean-distance and the
+    Euclidean orders agree on nearly every sample).
 
     Parameters
     ----------
@@ -117,18 +153,23 @@ def specificity(data: np.ndarray, ks, *, n_samples: int = 200, seed: int = 0) ->
     P = _points(data, "data")
     X = P.reshape(len(P), -1)
     mean, V, var = _svd(X)
+    T = (X - mean) @ V.T  # training scans in model coordinates (N, r)
+    X32 = X.astype(np.float32)
     rng = np.random.default_rng(seed)
     z = rng.standard_normal((int(n_samples), len(var)))
+    n_cand = min(3, len(X))
     out = []
     for k in ks:
         k = min(int(k), len(var))
-        S = mean + (z[:, :k] * np.sqrt(var[:k])) @ V[:k]
-        best = np.full(len(S), np.inf)
-        step = max(1, int(2e7 // X.size))  # samples per block: bounded memory
-        for a in range(0, len(S), step):
-            d = np.linalg.norm((S[a:a + step, None, :] - X[None, :, :]).reshape(-1, len(X), X.shape[1] // 3, 3),
-                               axis=3).mean(2)
-            best[a:a + step] = d.min(1)
+        Z = np.zeros_like(z)
+        Z[:, :k] = z[:, :k] * np.sqrt(var[:k])
+        d2 = ((Z[:, None, :] - T[None, :, :]) ** 2).sum(2)  # (S, N)
+        cand = np.argsort(d2, axis=1)[:, :n_cand]
+        best = np.full(len(Z), np.inf)
+        for a in range(0, len(Z), 16):  # blocks of samples: bounded memory, float32 distances
+            S = (mean + Z[a:a + 16, :k] @ V[:k]).astype(np.float32)
+            for c in range(n_cand):
+                best[a:a + 16] = np.minimum(best[a:a + 16], _row_distances(S - X32[cand[a:a + 16, c]]))
         out.append(best.mean())
     return np.array(out)
 
@@ -193,17 +234,24 @@ class ModelMetrics:
     n_scans : int
     vertex_share : float
         Fraction of the template's vertices every scan covers (the ones evaluated).
+    texture_consistency : dict or None
+        With subjects in ``scans.csv`` (several scans of one person):
+        ``{"mean": float, "subjects": {subject: float}, "n_vertices": {subject: int}}``, see
+        :func:`texture_consistency`.
     """
 
     shape: MetricCurves
     color: MetricCurves | None
     n_scans: int
     vertex_share: float
+    texture_consistency: dict | None = None
 
     def to_dict(self) -> dict:
         d = {"n_scans": self.n_scans, "vertex_share": self.vertex_share, "shape": self.shape.to_dict("mm")}
         if self.color is not None:
             d["color"] = self.color.to_dict("rgb")
+        if self.texture_consistency is not None:
+            d["texture_consistency"] = self.texture_consistency
         return d
 
 
@@ -232,6 +280,7 @@ def evaluate_build(build_dir, *, max_components: int | None = 20, n_samples: int
         raise InputError(build_dir, "is not a build output folder (no correspondence/registered.npz)")
     with np.load(path, allow_pickle=False) as z:
         shapes, colors, present = z["shapes_scan_frame"], z["colors"], z["present"].astype(bool)
+        subjects = z["subjects"] if "subjects" in z.files and z["subjects"].size else None
     full = present.all(0)
     if full.sum() < 3:
         raise InputError(path, "fewer than 3 template vertices are covered by every scan")
@@ -251,4 +300,49 @@ def evaluate_build(build_dir, *, max_components: int | None = 20, n_samples: int
     C = colors[:, full]
     if np.isfinite(C).all():
         color = metric_curves(C, max_components=max_components, n_samples=n_samples, seed=seed)
-    return ModelMetrics(shape=shape, color=color, n_scans=len(S), vertex_share=float(full.mean()))
+    tc = None
+    if subjects is not None and np.isfinite(colors[present]).all():
+        per = texture_consistency(colors, present, subjects)
+        if per:
+            tc = {"mean": float(np.mean([v for v, _ in per.values()])),
+                  "subjects": {k: v for k, (v, _) in per.items()},
+                  "n_vertices": {k: c for k, (_, c) in per.items()}}
+    return ModelMetrics(shape=shape, color=color, n_scans=len(S), vertex_share=float(full.mean()),
+                        texture_consistency=tc)
+
+
+def texture_consistency(colors: np.ndarray, present: np.ndarray, subjects) -> dict:
+    """Texture consistency of "Functional Faces" (Table 1): within each subject, the variance of
+    each registered vertex's colour over the subject's scans, averaged over the colour channels
+    and the vertices every one of those scans covers. Skin albedo does not change with
+    expression, so 0 means perfect correspondence.
+
+    Parameters
+    ----------
+    colors : (N, n, 3) float64
+        Registered colours (RGB in [0, 1]).
+    present : (N, n) bool
+    subjects : (N,) str
+        Subject of each scan ("" = none: left out).
+
+    Returns
+    -------
+    dict
+        ``{subject: (variance, vertices used)}`` for the subjects with at least two scans.
+    """
+    C = np.asarray(colors, dtype=np.float64)
+    P = np.asarray(present, dtype=bool)
+    subj = np.asarray(subjects).astype(str)
+    if C.ndim != 3 or C.shape[2] != 3 or P.shape != C.shape[:2] or subj.shape != (C.shape[0],):
+        raise InputError("colors", f"must be (N, n, 3) with present (N, n) and subjects (N,), got {C.shape}, "
+                                   f"{P.shape}, {subj.shape}")
+    out = {}
+    for s in sorted(set(subj) - {""}):
+        rows = np.flatnonzero(subj == s)
+        if len(rows) < 2:
+            continue
+        common = P[rows].all(0) & np.isfinite(C[rows]).all((0, 2))
+        if not common.any():
+            continue
+        out[s] = (float(C[rows][:, common].var(axis=0, ddof=0).mean()), int(common.sum()))
+    return out

@@ -432,15 +432,43 @@ class Model:
         if colors is not None:
             if not self.has_color:
                 raise InputError("colors", "the model has no colour part")
-            col = np.asarray(colors, dtype=np.float64)
-            if col.shape != (n, 3):
-                raise InputError("colors", f"must have shape ({n}, 3), got {col.shape}")
-            if not np.isfinite(col[p]).all():
-                raise InputError("colors", "present vertices contain NaN/inf")
-            csolve = self._solver(self.color_components, self.color_variances, p, ridge)
-            b = csolve(col[p] - self.mean_color[p])
-            beta = b / np.where(self.color_std > 0, self.color_std, 1.0) if normalized else b
+            beta = self.project_colors(colors, mask=p, normalized=normalized, ridge=ridge)
         return Projection(alpha, beta, T, rms)
+
+    def project_colors(self, colors: np.ndarray, *, mask: np.ndarray | None = None, normalized: bool = True,
+                       ridge: float = 0.0) -> np.ndarray:
+        """Colour coefficients of per-vertex colours in correspondence with the template.
+
+        Parameters
+        ----------
+        colors : (n, 3) float64
+            RGB in [0, 1].
+        mask : (n,) bool, optional
+            True where a colour is observed. Default: all.
+        normalized : bool
+            Coefficients in standard deviations (True) or colour units.
+        ridge : float
+            Tikhonov weight (``color_noise_variance``: the PPCA posterior mean).
+
+        Returns
+        -------
+        (k_c,) float64
+        """
+        if not self.has_color:
+            raise InputError("colors", "the model has no colour part")
+        n = self.n_vertices
+        col = np.asarray(colors, dtype=np.float64)
+        if col.shape != (n, 3):
+            raise InputError("colors", f"must have shape ({n}, 3), got {col.shape}")
+        p = np.ones(n, dtype=bool) if mask is None else np.asarray(mask)
+        if p.shape != (n,) or p.dtype != bool:
+            raise InputError("mask", f"must be boolean with shape ({n},), got {p.shape} {p.dtype}")
+        if not np.isfinite(col[p]).all():
+            raise InputError("colors", "present vertices contain NaN/inf")
+        if not (np.isfinite(ridge) and ridge >= 0):
+            raise InputError("ridge", f"must be finite and non-negative, got {ridge!r}")
+        b = self._solver(self.color_components, self.color_variances, p, ridge)(col[p] - self.mean_color[p])
+        return b / np.where(self.color_std > 0, self.color_std, 1.0) if normalized else b
 
 
 # --------------------------------------------------------------------------------------

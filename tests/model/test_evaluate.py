@@ -55,3 +55,46 @@ def test_metric_curves_shapes_and_bounds():
     assert m.k.tolist() == [1, 2, 3, 4, 5]
     assert np.all(np.diff(m.compactness) >= -1e-12) and m.compactness[-1] <= 1 + 1e-12
     assert m.to_dict("mm")["generalisation_mm"] == m.generalisation.tolist()
+
+
+def test_gram_metrics_equal_the_direct_definitions():
+    """Generalisation by one Gram matrix = an SVD per left-out scan; specificity's nearest-of-three
+    = the nearest by mean distance over all scans (random data, no shared structure)."""
+    rng = np.random.default_rng(5)
+    data = rng.standard_normal((9, 40, 3)) * np.linspace(1.0, 3.0, 40)[None, :, None]
+    X = data.reshape(9, -1)
+    ks = [1, 3, 7]
+    direct = np.zeros(len(ks))
+    for i in range(9):
+        O = np.delete(X, i, axis=0)
+        m = O.mean(0)
+        _, _, Vt = np.linalg.svd(O - m, full_matrices=False)
+        for j, k in enumerate(ks):
+            rec = m + (Vt[:k] @ (X[i] - m)) @ Vt[:k]
+            direct[j] += np.linalg.norm((rec - X[i]).reshape(-1, 3), axis=1).mean() / 9
+    np.testing.assert_allclose(generalisation(data, ks), direct, rtol=1e-9)
+    # specificity: the same samples (the same components), nearest by mean distance over all scans
+    from mmbuild.model.evaluate import _svd
+
+    m, Vt, var = _svd(X)
+    z = np.random.default_rng(0).standard_normal((50, len(var)))
+    for k in (1, 4):
+        S = m + (z[:, :k] * np.sqrt(var[:k])) @ Vt[:k]
+        d = np.linalg.norm((S[:, None] - X[None]).reshape(50, 9, -1, 3), axis=3).mean(2)
+        np.testing.assert_allclose(specificity(data, [k], n_samples=50, seed=0)[0], d.min(1).mean(), rtol=1e-6)  # float32
+
+
+def test_texture_consistency_known_variances():
+    from mmbuild.model.evaluate import texture_consistency
+
+    rng = np.random.default_rng(2)
+    base = rng.random((50, 3))
+    a = np.stack([base + d for d in (-0.1, 0.1)])  # subject a: variance 0.01 everywhere
+    b = np.stack([base, base, base])  # subject b: identical scans
+    colors = np.concatenate([a, b, base[None]])
+    present = np.ones((6, 50), bool)
+    present[2, :10] = False  # the first 10 vertices are missing in one of b's scans
+    out = texture_consistency(colors, present, np.array(["a", "a", "b", "b", "b", ""]))
+    assert set(out) == {"a", "b"}  # the scan without a subject is left out
+    np.testing.assert_allclose(out["a"][0], 0.01, rtol=1e-12)
+    assert out["a"][1] == 50 and out["b"][1] == 40 and out["b"][0] < 1e-30

@@ -116,3 +116,12 @@ def test_a_build_with_subjects_and_expressions_writes_an_expression_model(tmp_pa
         resid = d.reshape(-1) - E.T @ (E @ d.reshape(-1))
         assert np.linalg.norm(resid) < 0.5 * np.linalg.norm(d)
     np.testing.assert_allclose(m.instance(gamma=np.zeros(m.n_expression_components))[0], m.instance()[0])
+    # `mmbuild evaluate` on it: texture consistency per subject (each subject's 3 scans share
+    # one skin: small against the variance between different people's colours)
+    from mmbuild.model.evaluate import evaluate_build, texture_consistency
+
+    metrics = evaluate_build(tmp_path / "out", max_components=2, n_samples=20)
+    tc = metrics.texture_consistency
+    assert set(tc["subjects"]) == {"p0", "p1", "p2", "p3"}
+    between = texture_consistency(res.colors, res.present, np.array([f"x{i % 4}" for i in range(len(names))]))
+    assert tc["mean"] < 0.5 * np.mean([v for v, _ in between.values()])

@@ -1,6 +1,7 @@
 """End to end: synthetic faces with ground truth -> model, cache behaviour, bad scans, HDF5."""
 
 import json
+from pathlib import Path
 
 import h5py
 import numpy as np
@@ -55,6 +56,11 @@ def test_evaluate_a_built_model(builds, tmp_path, capsys):
     assert np.all(np.diff(c) > 0) and c[-1] <= 1 and np.all(np.diff(g) < 0) and g[0] > 0
     assert np.all(np.array(m["shape"]["specificity_mm"]) > 0)
     assert "compactness" in capsys.readouterr().out
+    # the plots: a real PNG, three panels per part (shape, colour)
+    from mmbuild.io import load_image
+
+    png = load_image(tmp_path / "metrics.png")
+    assert png.shape[0] > 400 and png.shape[1] > 800 and png[..., :3].std() > 0.05
 
 
 def test_registered_meshes_lie_on_their_scans_in_the_scan_frame(builds, database):
@@ -195,6 +201,48 @@ def test_fit_model_to_a_new_scan(builds, gl_rasteriser):
                        texture=None, vertex_colors=np.full((len(used), 3), 0.5), landmarks=new.landmarks)
     with pytest.raises(InputError, match="covers only"):
         fit_scan(res.model, ref, chin, rasteriser=gl_rasteriser)
+
+
+def test_fit_cli_robust_icp_beats_the_uv_fit(builds, tmp_path, gl_rasteriser, capsys):
+    """`mmbuild fit`: robust ICP under the prior on held-out scans, the fit report, refusals."""
+    from mmbuild.cli import main
+    from mmbuild.io import load_mesh, save_landmarks, save_mesh_obj
+    from mmbuild.mesh import closest_points
+    from mmbuild.model.fit import fit_scan, load_reference
+    from mmbuild.model.icp import fit_surface
+
+    res, folder = builds[True]
+    rng = np.random.default_rng(7)
+    face = synth.make_face(identity=rng.standard_normal(synth.N_IDENTITY), n_vertices=15000, pose="random",
+                           seed=7, atlas="shuffled", noise_mm=0.1)
+    scans = tmp_path / "scans"
+    scans.mkdir()
+    save_mesh_obj(scans / "held_out.obj", face.mesh)
+    save_landmarks(scans / "held_out.ljson", face.mesh.landmarks)
+    big = face.mesh.transformed(scale=10.0)  # centimetres read as millimetres the other way round
+    save_mesh_obj(scans / "ten_times.obj", big)
+    save_landmarks(scans / "ten_times.ljson", big.landmarks)
+    out = tmp_path / "fits"
+    code = main(["fit", str(folder), str(scans / "held_out.obj"), str(scans / "ten_times.obj"), "-o", str(out),
+                 "--units", "mm"])
+    assert code == 1  # one refused
+    fit = json.loads((out / "held_out.fit.json").read_text())
+    failed = json.loads((out / "failed.json").read_text())
+    assert [Path(f["scan"]).name for f in failed] == ["ten_times.obj"]
+    page = (out / "index.html").read_text()
+    assert "held_out" in page and "ten_times" in page and (out / "renders" / "held_out.fit.png").is_file()
+    assert fit["coverage"] > 0.9 and fit["landmark_rms_mm"] < 3.0
+    # the ICP fit lies on the scan; the UV (TPS) fit of the same model lies further off
+    mesh = load_mesh(scans / "held_out.obj")
+    icp = fit_surface(res.model, mesh.replace(landmarks=face.mesh.landmarks))
+    uv = fit_scan(res.model, load_reference(folder), face.mesh, rasteriser=gl_rasteriser)
+    d_icp = np.linalg.norm(closest_points(mesh.vertices, mesh.faces, icp.vertices)[0] - icp.vertices, axis=1)
+    d_uv = np.linalg.norm(closest_points(mesh.vertices, mesh.faces, uv.vertices)[0] - uv.vertices, axis=1)
+    assert np.median(d_icp) < np.median(d_uv)
+    assert abs(fit["rms_mm"] - icp.rms) < 0.05
+    assert "rms" in capsys.readouterr().out
+    print(f"\nheld-out synthetic face, median distance of the fit to the scan: ICP {np.median(d_icp):.2f} mm, "
+          f"UV {np.median(d_uv):.2f} mm; CLI rms {fit['rms_mm']:.2f} mm")
 
 
 def test_user_template_mesh_gives_the_model_its_topology(tmp_path, gl_rasteriser):
