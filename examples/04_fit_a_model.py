@@ -13,11 +13,11 @@ from pathlib import Path
 
 import numpy as np
 
+from mmbuild.build import BuildConfig, build
 from mmbuild.datasets import synth
+from mmbuild.mesh import closest_points
 from mmbuild.model.fit import fit_scan, load_reference
 from mmbuild.model.icp import fit_surface
-from mmbuild.mesh import closest_points
-from mmbuild.build import BuildConfig, build
 
 
 def main(argv=None):

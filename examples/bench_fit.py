@@ -6,7 +6,7 @@ Two parts (issue 13):
    template); random instances re-triangulated from a fresh sampling to ~50k vertices, moved
    by up to 20° and 40 mm, 0.1 mm noise along the normals, a 12 mm hole. The error is the
    per-vertex distance to the known instance (correspondence, not just surface distance);
-   seconds per fit, also as a ratio to an ``np.sort`` of 10M floats timed in the same process.
+   seconds per fit, also as a ratio to the np.sort baseline of ``mmbuild bench`` timed in the same process.
 2. **Held-out ICT-FaceKit scans** (``../shared/data/ict-facekit``; skipped without it): a model
    built by mmbuild from ICT scans (remeshed 8k–60k vertices, 20° pose, 0.1–0.3 mm noise,
    per-person skin, 0–3 rings of head/neck, 30 % open mouths), fitted to other people's scans
@@ -31,19 +31,13 @@ from pathlib import Path
 import numpy as np
 from scipy.interpolate import LinearNDInterpolator
 
+from mmbuild.bench import baseline_seconds
 from mmbuild.datasets import synth
 from mmbuild.mesh import TexturedMesh, closest_points, vertex_normals
 from mmbuild.model.icp import fit_surface
 from mmbuild.model.model import build_model
 
 ST_SCALE = np.array([80.0, 1.0])  # s is an angle: in mm before triangulating (s, t)
-
-
-def _sort_baseline() -> float:
-    x = np.random.default_rng(0).random(10_000_000)
-    t = time.perf_counter()
-    np.sort(x)
-    return time.perf_counter() - t
 
 
 def _rotation(rng, max_deg):
@@ -86,7 +80,7 @@ def own_instances(n_fits: int, base_sort: float) -> None:
     a = np.array(rows)
     print(f"\n### Own instances ({n_fits}; model: {model.n_vertices} vertices, {model.n_shape_components} "
           "components; scans ~50k vertices, 20°, 40 mm, 0.1 mm noise, 12 mm hole; no landmarks)\n")
-    print("| scan vertices | per-vertex error mean / p95 (mm) | surface RMS (mm) | s per fit | × np.sort(10M) |")
+    print("| scan vertices | per-vertex error mean / p95 (mm) | surface RMS (mm) | s per fit | × baseline |")
     print("|---|---|---|---|---|")
     for nv, m, p, rms, dt in rows:
         print(f"| {nv} | {m:.3f} / {p:.3f} | {rms:.3f} | {dt:.2f} | {dt / base_sort:.1f} |")
@@ -186,7 +180,7 @@ def main(argv=None) -> int:
     ap.add_argument("--no-ict", dest="ict", action="store_false")
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.WARNING)
-    base = _sort_baseline()
+    base = baseline_seconds()
     own_instances(3 if args.quick else 5, base)
     if args.ict:
         ict_part(8 if args.quick else 16, 4 if args.quick else 8, 512)

@@ -21,7 +21,8 @@ built without landmarks, all scans for the first row), and seconds of the corres
 stage per scan that needed it.
 
 ``--person`` instead builds 8 expression scans of one person (only the neutral one
-landmarked) with and without ``feature_matches``; ``--stage correspond`` measures the
+landmarked) with functional maps, with maps + GMDS (``correspond.mode = "gmds"``) and with
+``feature_matches``; ``--stage correspond`` measures the
 landmark transfer alone (no build: faster, for iterating).
 
     python examples/bench_no_landmarks.py                    # 20 people, 1024²
@@ -41,8 +42,8 @@ from pathlib import Path
 
 import numpy as np
 
-from mmbuild.datasets import ict
 from mmbuild.build import BuildConfig, build  # noqa: E402
+from mmbuild.datasets import ict
 
 
 def random_rigid(rng: np.random.Generator, *, max_deg: float = 20.0, max_shift: float = 50.0):
@@ -186,14 +187,15 @@ def main():
     plan = {"all": ("all landmarked", set(range(n))), "one": ("one landmarked", {0}), "none": ("none", set())}
     if args.person:
         plan = {"all": ("all landmarked", set(range(n))), "one": ("neutral landmarked", {0}),
-                "fm": ("neutral landmarked + feature_matches", {0})}
-        rows = ["all", "one", "fm"]
+                "fm": ("neutral landmarked + feature_matches", {0}), "gmds": ("neutral landmarked, maps + GMDS", {0})}
+        rows = ["all", "one", "gmds", "fm"] if args.rows == "all,one,none" else rows
     results = {}
     with tempfile.TemporaryDirectory() as tmp:
         root = args.out or Path(tmp)
         for r in rows:
             label, keep = plan[r]
-            c = cfg.replace({"align.feature_matches": True}) if r == "fm" else cfg
+            c = (cfg.replace({"align.feature_matches": True}) if r == "fm"
+                 else cfg.replace({"correspond.mode": "gmds"}) if r == "gmds" else cfg)
             try:
                 results[label] = run_build(scans, truths, root / r, c, keep)
             except Exception as exc:  # a row that cannot be built is reported, not fatal

@@ -3,7 +3,7 @@
 Builds ``--n`` built-in synthetic scans (default 100, 30k vertices, 1024², the defaults), then
 times in this process: ``evaluate_build`` (compactness, generalisation, specificity of shape and
 colour, k = 1…20, 200 samples) and ``write_report`` (explorer data, renders, metric plots, the
-contact sheet of every scan). Prints a Markdown table; × = ratio to an np.sort of 10M floats timed
+contact sheet of every scan). Prints a Markdown table; × = ratio to an the np.sort baseline of `mmbuild bench` (2^20 floats) timed
 in the same process.
 
     python examples/bench_report.py                # 100 scans at 1024²
@@ -18,8 +18,7 @@ import tempfile
 import time
 from pathlib import Path
 
-import numpy as np
-
+from mmbuild.bench import baseline_seconds
 from mmbuild.build import BuildConfig, build
 from mmbuild.datasets.folders import write_synthetic
 from mmbuild.io import save_json
@@ -36,10 +35,7 @@ def main(argv=None) -> int:
     ap.add_argument("--keep", type=Path, default=None, help="build here (and keep it) instead of a temp folder")
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.WARNING)
-    x = np.random.default_rng(0).random(10_000_000)
-    t = time.perf_counter()
-    np.sort(x)
-    base = time.perf_counter() - t
+    base = baseline_seconds()
     with tempfile.TemporaryDirectory() as tmp:
         root = args.keep or Path(tmp)
         scans = root / "scans"
@@ -58,7 +54,7 @@ def main(argv=None) -> int:
     print(f"\n{args.n} synthetic scans, {args.vertices} vertices, {args.size}²: template "
           f"{res.model.n_vertices} vertices, {res.model.n_shape_components} shape / "
           f"{res.model.n_color_components} colour components\n")
-    print("| step | seconds | × np.sort(10M) |")
+    print("| step | seconds | × baseline |")
     print("|---|---|---|")
     for label, s in (("whole build (incl. its report)", t_build), ("all metrics (shape + colour, k = 1…20)", t_metrics),
                      ("report (explorer, renders, plots, contact sheet)", t_report)):

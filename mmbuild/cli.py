@@ -239,17 +239,22 @@ def _cmd_correspond(args) -> int:
         write_failed(out, failed)
         raise InputError(args.scans_dir, "no scan in it has usable landmarks (one landmarked reference is needed)")
     todo = [s for s in scans if s.path in marked and s is not ref_src and (args.all or not marked[s.path])]
-    mode = "groupwise" if args.groupwise else "pairwise"
+    method = args.method
+    if method == "gmds" and args.groupwise:
+        raise InputError("--method", "gmds refines pairwise maps: drop --groupwise")
     done = transfer_to_each(ref, todo, lambda src: check_scan(load_source(src, landmarks=False), n_landmarks=None,
                                                               units=None)[0],
-                            k=args.k, mode=mode, orthonormal=args.orthonormal, refine=args.refine,
+                            k=args.k, mode="groupwise" if args.groupwise else "pairwise",
+                            orthonormal=args.orthonormal, refine=args.refine, gmds=method == "gmds",
                             cache_dir=out / "eigenbasis", progress=progress(not args.quiet), on_fault=skip)
+    mode = ("pairwise functional maps + GMDS" if method == "gmds"
+            else f"{'groupwise' if args.groupwise else 'pairwise'} functional maps")
     for src, r in done:
         save_landmarks(out / f"{src.name}.ljson", r.landmarks)
         save_npy(out / f"{src.name}.fmap.npy", r.C_rs)
         save_npy(out / f"{src.name}.p2p.npy", r.p2p_rs)
     write_failed(out, failed)
-    print(f"{mode} functional maps from {ref_src.path.name} to {len(done)} scan(s): landmarks (.ljson), "
+    print(f"{mode} from {ref_src.path.name} to {len(done)} scan(s): landmarks (.ljson), "
           f"maps C_rs (.fmap.npy) and point maps p2p_rs (.p2p.npy) in {out}" +
           (f"; {len(failed)} failed (see {out / 'failed.json'})" if failed else ""))
     return 0 if done or not todo else 1
@@ -575,6 +580,8 @@ def build_parser() -> argparse.ArgumentParser:
     g = co.add_mutually_exclusive_group()
     g.add_argument("--pairwise", action="store_true", help="each scan against the reference (the default)")
     g.add_argument("--groupwise", action="store_true", help="cycle-consistent maps over all scans")
+    co.add_argument("--method", choices=("fmaps", "gmds"), default="fmaps",
+                    help="gmds: refine each pairwise map by GMDS (minimum geodesic distortion; scans of one person)")
     co.add_argument("--orthonormal", action="store_true", help="orthonormal groupwise maps")
     co.add_argument("--refine", action=argparse.BooleanOptionalAction, default=True, help="ZoomOut refinement")
     co.add_argument("--k", type=_positive_int(4, 500), default=30, help="functional map size")

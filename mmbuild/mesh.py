@@ -324,23 +324,6 @@ class SurfaceQuery:
 
 
 def closest_points(vertices: np.ndarray, faces: np.ndarray, points: np.ndarray, *, candidates: int = 24):
-    """Closest points on a triangle mesh surface (one query; see :class:`SurfaceQuery`).
-
-    Parameters
-    ----------
-    vertices : (n, 3) float64
-    faces : (m, 3) int64
-    points : (p, 3) float64
-    candidates : int
-
-    Returns
-    -------
-    closest : (p, 3) float64
-    face : (p,) int64
-    bary : (p, 3) float64
-        Barycentric coordinates of ``closest`` in ``face``.
-    """
-    q = np.asarray(points, dtype=np.float64)
-    if q.ndim != 2 or q.shape[1] != 3:
-        raise ValueError(f"points must have shape (p, 3), got {q.shape}")
-    return SurfaceQuery(vertices, faces).closest(q, candidates=candidates)
+    """Closest points on a triangle mesh surface, for one batch of ``points (p, 3)``:
+    :meth:`SurfaceQuery.closest` of ``vertices (n, 3)``, ``faces (m, 3)`` (same returns)."""
+    return SurfaceQuery(vertices, faces).closest(points, candidates=candidates)

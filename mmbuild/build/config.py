@@ -118,11 +118,14 @@ class CorrespondOptions(_Section):
 
     Attributes
     ----------
-    mode : {"pairwise", "groupwise", "off"}
+    mode : {"pairwise", "groupwise", "gmds", "off"}
         Scans without landmarks get the first landmarked scan's landmarks through functional
         maps (:func:`mmbuild.correspond.transfer.transfer_landmarks`); with no landmarked scan,
         from the reference face shipped with the package
-        (:func:`mmbuild.correspond.transfer.shipped_reference`). ``"off"``: they fail instead.
+        (:func:`mmbuild.correspond.transfer.shipped_reference`). ``"gmds"``: pairwise maps
+        refined by GMDS, the minimum-distortion embedding of "Face2Face"
+        (:func:`mmbuild.correspond.transfer.gmds_refined`; meant for scans of one person).
+        ``"off"``: they fail instead.
     k : int
         Functional map size.
     orthonormal : bool
@@ -135,7 +138,7 @@ class CorrespondOptions(_Section):
     """
 
     _name = "correspond"
-    mode: str = _opt("pairwise", "choice", ("pairwise", "groupwise", "off"))
+    mode: str = _opt("pairwise", "choice", ("pairwise", "groupwise", "gmds", "off"))
     k: int = _opt(30, "int", 4, 500)
     orthonormal: bool = _opt(False, "bool")
     refine: bool = _opt(True, "bool")

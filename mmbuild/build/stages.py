@@ -265,7 +265,8 @@ def correspond_stage(ctx: StageContext, scans: list[Scan]) -> tuple[dict, set]:
         bad.add(item[0].name)
 
     done = transfer_to_each(ref_mesh, todo, lambda item: _load_checked(item[0], cfg, landmarks=False), k=c.k,
-                            mode=c.mode, orthonormal=c.orthonormal, refine=refine, extrinsic=c.extrinsic,
+                            mode="pairwise" if c.mode == "gmds" else c.mode, orthonormal=c.orthonormal,
+                            refine=refine, extrinsic=c.extrinsic, gmds=c.mode == "gmds",
                             cache_dir=paths.eigenbasis, engine=ctx.engine, on_fault=fault)
     for (s, key), tr in done:
         f = paths.transferred_landmarks(s.name)
@@ -274,7 +275,8 @@ def correspond_stage(ctx: StageContext, scans: list[Scan]) -> tuple[dict, set]:
         save_npy(paths.transfer_map(s.name), tr.C_rs)
         save_text(paths.transfer_key(s.name), key)
         result[s.name] = tr.landmarks
-    log.info("functional-map landmarks for %d scan(s) from reference %s", len(done), ref_name)
+    log.info("%s landmarks for %d scan(s) from reference %s",
+             "functional-map + GMDS" if c.mode == "gmds" else "functional-map", len(done), ref_name)
     return result, bad
 
 

@@ -18,6 +18,7 @@ matched to vertex ``i`` of the reference.
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 from dataclasses import dataclass
 from functools import lru_cache
@@ -377,8 +378,8 @@ def transfer_landmarks(reference: TexturedMesh, scans: list, *, k: int = 30, k_b
 
 
 def transfer_to_each(reference: TexturedMesh, items: list, load, *, k: int = 30, mode: str = "pairwise",
-                     orthonormal: bool = False, refine: bool = True, extrinsic: bool = False, cache_dir=None,
-                     progress=None, engine=None, on_fault=None) -> list:
+                     orthonormal: bool = False, refine: bool = True, extrinsic: bool = False, gmds: bool = False,
+                     cache_dir=None, progress=None, engine=None, on_fault=None) -> list:
     """:func:`transfer_landmarks` from ``reference`` to a collection of scans, one bad scan
     recorded and skipped.
 
@@ -392,6 +393,8 @@ def transfer_to_each(reference: TexturedMesh, items: list, load, *, k: int = 30,
     load : callable
     k, mode, orthonormal, refine, extrinsic
         As :func:`transfer_landmarks` (``mode="groupwise"`` maps the whole collection at once).
+    gmds : bool
+        Refine each pairwise transfer by GMDS (:func:`gmds_refined`).
     cache_dir : path-like, optional
         Eigenbasis cache of :func:`spectrum`.
     progress : callable, optional
@@ -434,7 +437,7 @@ def transfer_to_each(reference: TexturedMesh, items: list, load, *, k: int = 30,
                                        orthonormal=orthonormal, refine=refine, extrinsic=extrinsic,
                                        spectra=[ref_spec] + [sp for _, _, sp in ok])
         return [(item, tr) for (item, _, _), tr in zip(ok, transfers)]
-    step = partial(_transfer_one, reference, ref_spec, load, cache_dir, k, refine, extrinsic)
+    step = partial(_transfer_one, reference, ref_spec, load, cache_dir, k, refine, extrinsic, gmds)
     done = []
     for item, out in zip(items, eng.try_map(step, items, desc="correspond: maps")):
         if out.ok:
@@ -449,6 +452,23 @@ def _load_with_spectrum(load, cache_dir, item):
     return m, spectrum(m, cache_dir=cache_dir)
 
 
-def _transfer_one(reference, ref_spec, load, cache_dir, k, refine, extrinsic, item):
+def _transfer_one(reference, ref_spec, load, cache_dir, k, refine, extrinsic, gmds, item):
     m, sp = _load_with_spectrum(load, cache_dir, item)
-    return transfer_landmarks(reference, [m], k=k, refine=refine, extrinsic=extrinsic, spectra=[ref_spec, sp])[0]
+    tr = transfer_landmarks(reference, [m], k=k, refine=refine, extrinsic=extrinsic, spectra=[ref_spec, sp])[0]
+    return gmds_refined(reference, m, tr) if gmds else tr
+
+
+def gmds_refined(reference: TexturedMesh, scan: TexturedMesh, tr: "LandmarkTransfer", **kw) -> "LandmarkTransfer":
+    """A functional-map transfer refined by GMDS (:func:`mmbuild.correspond.gmds.gmds_landmarks`),
+    started from the functional map's point map (or, where that map lives on decimated meshes,
+    from the rigid motion carrying the reference's landmarks onto the transferred ones)."""
+    from mmbuild.correspond.gmds import gmds_landmarks
+    from mmbuild.geometry.procrustes import procrustes
+
+    if tr.p2p_rs.shape == (reference.n_vertices,):
+        start = np.asarray(scan.vertices)[tr.p2p_rs]
+    else:
+        start = procrustes(reference.landmarks, tr.landmarks, scale=False).apply(reference.vertices)
+    lm = gmds_landmarks(reference, scan.replace(landmarks=None), start=start, **kw)
+    ids = cKDTree(scan.vertices).query(lm)[1].astype(np.int64)
+    return dataclasses.replace(tr, landmarks=lm, vertex_ids=ids)

@@ -358,6 +358,14 @@ class Model:
         P = (Q * inv) @ Q.T @ U
         return lambda d: P @ d.reshape(-1)
 
+    def _mask(self, mask) -> np.ndarray:
+        """``mask`` checked as ``(n,) bool`` (None: every vertex)."""
+        n = self.n_vertices
+        p = np.ones(n, dtype=bool) if mask is None else np.asarray(mask)
+        if p.shape != (n,) or p.dtype != bool:
+            raise InputError("mask", f"must be boolean with shape ({n},), got {p.shape} {p.dtype}")
+        return p
+
     def project(self, vertices: np.ndarray, *, mask: np.ndarray | None = None, align: bool = True,
                 colors: np.ndarray | None = None, normalized: bool = True, ridge: float = 0.0,
                 max_iter: int = 100, tol: float = 1e-12) -> Projection:
@@ -395,9 +403,7 @@ class Model:
         v = np.asarray(vertices, dtype=np.float64)
         if v.shape != (n, 3):
             raise InputError("vertices", f"must have shape ({n}, 3), got {v.shape}")
-        p = np.ones(n, dtype=bool) if mask is None else np.asarray(mask)
-        if p.shape != (n,) or p.dtype != bool:
-            raise InputError("mask", f"must be boolean with shape ({n},), got {p.shape} {p.dtype}")
+        p = self._mask(mask)
         if p.sum() < 3:
             raise InputError("mask", f"needs at least 3 present vertices, got {int(p.sum())}")
         if not np.isfinite(v[p]).all():
@@ -460,9 +466,7 @@ class Model:
         col = np.asarray(colors, dtype=np.float64)
         if col.shape != (n, 3):
             raise InputError("colors", f"must have shape ({n}, 3), got {col.shape}")
-        p = np.ones(n, dtype=bool) if mask is None else np.asarray(mask)
-        if p.shape != (n,) or p.dtype != bool:
-            raise InputError("mask", f"must be boolean with shape ({n},), got {p.shape} {p.dtype}")
+        p = self._mask(mask)
         if not np.isfinite(col[p]).all():
             raise InputError("colors", "present vertices contain NaN/inf")
         if not (np.isfinite(ridge) and ridge >= 0):

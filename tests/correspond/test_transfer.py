@@ -189,3 +189,30 @@ def test_cli_build_with_feature_matches_from_files(tmp_path, caplog):
     counts = [int(r.getMessage().split("->")[1].split()[0]) for r in caplog.records
               if "control points" in r.getMessage()]
     assert len(counts) == 2 and min(counts) >= 20
+
+
+def test_gmds_landmarks_for_a_build_of_one_person(tmp_path, gl_rasteriser, caplog):
+    """`correspond.mode = "gmds"`: the functional-map landmarks of one person's expression scans
+    refined by GMDS; the build runs, says so, and its landmarks are as good as the maps' (the
+    synthetic expressions are not isometries, so GMDS is not expected to beat them much)."""
+    import logging
+
+    rng = np.random.default_rng(8)
+    identity = rng.standard_normal(8)
+    faces = [synth.make_face(identity=identity, expression=None if i == 0 else synth.random_expression(rng),
+                             n_vertices=9000, seed=40 + i, pose="random", name=f"g{i}") for i in range(4)]
+    scans = [f.mesh.replace(name=f"g{i}", landmarks=f.mesh.landmarks if i == 0 else None) for i, f in enumerate(faces)]
+    truth = [{"gt_s": f.st[:, 0], "gt_t": f.st[:, 1]} for f in faces]
+    lm_err = {}
+    for mode in ("pairwise", "gmds"):
+        cfg = BuildConfig.from_dict({"uv.size": 256, "template.spacing": 2.0, "correspond.mode": mode})
+        with caplog.at_level(logging.INFO, logger="mmbuild.build"):
+            res = build(scans, tmp_path / mode, cfg, attributes=truth, rasteriser=gl_rasteriser)
+        assert not res.failed
+        got = [np.load(tmp_path / mode / "cache" / "correspond" / f"g{i}.landmarks.npy") for i in (1, 2, 3)]
+        lm_err[mode] = float(np.mean([np.linalg.norm(g - f.mesh.landmarks, axis=1).mean()
+                                      for g, f in zip(got, faces[1:])]))
+    assert any("functional-map + GMDS landmarks for 3 scan(s)" in r.getMessage() for r in caplog.records)
+    print(f"\none person, 3 expression scans: landmark error fmaps {lm_err['pairwise']:.2f} mm, "
+          f"fmaps + GMDS {lm_err['gmds']:.2f} mm")
+    assert lm_err["gmds"] < 1.25 * lm_err["pairwise"] and lm_err["gmds"] < 4.0
