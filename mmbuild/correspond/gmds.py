@@ -24,9 +24,9 @@ This implementation:
   (a point inside the surface's triangles: ``(face, barycentric)``); coarse to fine in the
   number of samples (the points added at a finer level start where the coarse embedding
   carries them);
-* the lip handling of the paper: pairs whose geodesic on X runs through the mouth region
-  (``d_X(i, j) >= m_i + m_j - tol`` with ``m`` the distance to the mouth) get weight 0, since
-  an open mouth changes those geodesics on Y;
+* the lip handling of the paper: pairs from above the mouth to below it whose geodesic on X
+  runs through it (``d_X(i, j) >= m_i + m_j - tol`` with ``m`` the distance to the inner lips)
+  get weight 0, since an open mouth lengthens those geodesics on Y;
 * no symmetric flips: the embedding starts from a rigid alignment of X onto Y (or a given
   start) and moves each point only locally, so it cannot jump to the mirrored solution.
 """
@@ -48,8 +48,10 @@ __all__ = ["GMDSResult", "farthest_points", "mouth_weights", "rigid_start", "gmd
 
 log = logging.getLogger(__name__)
 
-#: the iBUG-68 inner-lip landmarks (0-based): the mouth region of the lip handling
-INNER_LIPS = tuple(range(60, 68))
+#: the iBUG-68 inner-lip landmarks (0-based): the mouth of the lip handling (corners 60 and 64
+#: with both lips)
+UPPER_INNER_LIP = (60, 61, 62, 63, 64)
+LOWER_INNER_LIP = (60, 64, 65, 66, 67)
 
 
 @dataclass(frozen=True, eq=False)
@@ -119,15 +121,19 @@ def farthest_points(vertices: np.ndarray, n: int, *, seeds=None, allowed=None) -
     return np.asarray(chosen[:max(n, 0)] if len(chosen) > n else chosen, dtype=np.int64)
 
 
-def mouth_weights(D_x: np.ndarray, mouth_distance: np.ndarray, *, tol: float = 2.0) -> np.ndarray:
-    """Pair weights that drop the geodesics running through the mouth.
+def mouth_weights(D_x: np.ndarray, mouth_distance: np.ndarray, side=None, *, tol: float = 2.0) -> np.ndarray:
+    """Pair weights that drop the geodesics running across the mouth.
 
     Parameters
     ----------
     D_x : (N, N) float64
         Geodesic distances between the samples on X.
     mouth_distance : (N,) float64
-        Each sample's geodesic distance to the mouth region on X.
+        Each sample's geodesic distance to the mouth (the inner lips) on X.
+    side : (N,) int, optional
+        +1 above the mouth (nearer the upper inner lip), -1 below. Given, only pairs on
+        opposite sides are dropped: an open mouth lengthens the paths from the upper face to
+        the lower one, not those that merely pass near the lips.
     tol : float
         A pair is dropped when ``D_x[i, j] >= m_i + m_j - tol`` (its geodesic passes within
         about ``tol / 2`` of the mouth).
@@ -138,7 +144,11 @@ def mouth_weights(D_x: np.ndarray, mouth_distance: np.ndarray, *, tol: float = 2
         1 or 0, zero diagonal.
     """
     m = np.asarray(mouth_distance, dtype=np.float64)
-    W = (np.asarray(D_x) < m[:, None] + m[None, :] - tol).astype(np.float64)
+    through = np.asarray(D_x) >= m[:, None] + m[None, :] - tol
+    if side is not None:
+        sd = np.asarray(side)
+        through &= sd[:, None] != sd[None, :]
+    W = (~through).astype(np.float64)
     np.fill_diagonal(W, 0.0)
     return W
 
@@ -235,9 +245,9 @@ def gmds(X: TexturedMesh, Y: TexturedMesh, *, n_samples: int = 100, seeds=None, 
         Alternations per level (the search radius halves each round).
     radius : float, optional
         First search radius (mm); default 8 % of X's bounding-box diagonal.
-    mouth : (m,) int64, optional
-        Vertices of X's mouth region (e.g. the inner-lip landmark vertices): the pairs whose
-        geodesic crosses it are dropped.
+    mouth : ((u,) int64, (l,) int64), optional
+        Vertices of X's upper and lower inner lip (e.g. their landmark vertices): the pairs
+        from above the mouth to below it whose geodesic runs through it are dropped.
     mouth_tol : float
         See :func:`mouth_weights`.
     rings : int
@@ -266,8 +276,13 @@ def gmds(X: TexturedMesh, Y: TexturedMesh, *, n_samples: int = 100, seeds=None, 
     tree_x_full = cKDTree(X_full.vertices)
     # X's vertices (the decimated ones) moved as the start moves the full mesh's nearest vertices
     placed = start_full[tree_x_full.query(vx)[1]] + (vx - X_full.vertices[tree_x_full.query(vx)[1]])
-    if seeds is not None and len(seeds) and X is not X_full:
-        seeds = cKDTree(vx).query(np.asarray(X_full.vertices)[np.asarray(seeds, np.int64)])[1]
+    if X is not X_full:  # vertex ids of the full X -> the decimated copy's nearest vertices
+        tree_x = cKDTree(vx)
+        if seeds is not None and len(seeds):
+            seeds = tree_x.query(np.asarray(X_full.vertices)[np.asarray(seeds, np.int64)])[1]
+        if mouth is not None:
+            mouth = tuple(np.unique(tree_x.query(np.asarray(X_full.vertices)[np.asarray(part, np.int64)])[1])
+                          for part in mouth)
     hx = ChordGeodesics(vx, X.faces, rings=rings)
     hy = ChordGeodesics(vy, Y.faces, rings=rings)
     allowed = None
@@ -282,8 +297,10 @@ def gmds(X: TexturedMesh, Y: TexturedMesh, *, n_samples: int = 100, seeds=None, 
     D_x = Fx[samples]
     D_x = 0.5 * (D_x + D_x.T)
     np.fill_diagonal(D_x, 0.0)
-    if mouth is not None and len(mouth):
-        W = mouth_weights(D_x, hx.distance_to(np.asarray(mouth, np.int64))[samples], tol=mouth_tol)
+    if mouth is not None:
+        upper, lower = (np.asarray(part, np.int64) for part in mouth)
+        du, dl = hx.distance_to(upper)[samples], hx.distance_to(lower)[samples]
+        W = mouth_weights(D_x, np.minimum(du, dl), np.where(du <= dl, 1, -1), tol=mouth_tol)
         log.info("gmds: the lip handling drops %.0f%% of the pairs", 100 * (1 - W.sum() / (N * (N - 1))))
     else:
         W = np.ones((N, N))
@@ -394,7 +411,7 @@ def gmds_landmarks(reference: TexturedMesh, scan: TexturedMesh, *, n_samples: in
         raise InputError(reference.source, "the GMDS reference needs landmarks")
     lm = np.asarray(reference.landmarks, np.float64)
     ids = cKDTree(reference.vertices).query(lm)[1]
-    mouth = ids[list(INNER_LIPS)] if len(lm) == 68 else None
+    mouth = (ids[list(UPPER_INNER_LIP)], ids[list(LOWER_INNER_LIP)]) if len(lm) == 68 else None
     start = kw.pop("start", None)
     start = rigid_start(reference, scan) if start is None else start
     if "region" not in kw:  # the face: within `margin` of the landmarks (scans share it, not their necks)

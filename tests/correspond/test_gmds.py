@@ -83,6 +83,9 @@ def test_mouth_weights_drop_the_geodesics_through_the_mouth():
     assert W[0, 2] == 0 and W[2, 3] == 0  # through the mouth
     assert W[0, 3] == 1  # beside it
     assert (np.diag(W) == 0).all() and (W == W.T).all()
+    # with sides (0 and 3 above, 1 at the lip, counted above, 2 below): only 0-2 and 3-2 cross
+    W = mouth_weights(D, m, np.array([1, 1, -1, 1]), tol=1.0)
+    assert W[0, 2] == 0 and W[2, 3] == 0 and W[0, 1] == 1 and W[1, 3] == 1
 
 
 def test_farthest_points_seeds_and_region():
@@ -109,6 +112,19 @@ def test_gmds_landmarks_follow_an_isometry():
     shift = 6.0 * np.stack([np.cos(marks_uv[:, 1] / 35), np.sin(marks_uv[:, 0] / 45)], 1)
     start_err = np.linalg.norm(_roll(marks_uv + shift, 40.0) - _roll(marks_uv, 40.0), axis=1)
     assert err.mean() < 0.015 * np.hypot(W_, H_) and err.mean() < 0.5 * start_err.mean(), (err, start_err)
+
+
+def test_gmds_on_decimated_copies_maps_vertex_ids():
+    """Seeds and the mouth are vertex ids of the full meshes, also when GMDS runs on decimated
+    copies; the result is on the full meshes."""
+    X, uv_x = _sheet(12000, 5, 70.0, holes=())
+    near = np.linalg.norm(uv_x, axis=1) < 6
+    mouth = (np.flatnonzero(near & (uv_x[:, 1] >= 0)), np.flatnonzero(near & (uv_x[:, 1] < 0)))
+    seeds = np.array([int(np.argmin(np.linalg.norm(uv_x - c, axis=1))) for c in ([-60, 40], [60, -40])])
+    assert max(mouth[0].max(), mouth[1].max(), seeds.max()) > 6000
+    res = gmds(X, X, n_samples=30, seeds=seeds, mouth=mouth, decimate_to=3000, rounds=1, start=X.vertices)
+    assert res.samples_x.max() < X.n_vertices and res.weights.sum() < 30 * 29  # some pairs dropped
+    np.testing.assert_allclose(X.vertices[res.samples_x[:2]], X.vertices[seeds], atol=4.0)
 
 
 @pytest.mark.parametrize("bad", ["few", "start"])
