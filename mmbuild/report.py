@@ -337,8 +337,8 @@ def fit_renders(model, mesh, fit, folder, *, rasteriser=None, size: int = 256) -
     folder.mkdir(parents=True, exist_ok=True)
     to_model = fit.pose.inverse()
     v = fit.refined if fit.refined is not None else fit.vertices
-    scan_col = mesh.vertex_colors if mesh.vertex_colors is not None else None
-    panels = [render_mesh(to_model.apply(mesh.vertices), mesh.faces, scan_col, size=size, rasteriser=rasteriser),
+    panels = [render_mesh(to_model.apply(mesh.vertices), mesh.faces, mesh.vertex_colors, size=size,
+                          rasteriser=rasteriser),
               render_mesh(to_model.apply(v), model.faces, None if fit.colors is None else np.clip(fit.colors, 0, 1),
                           size=size, rasteriser=rasteriser),
               render_mesh(to_model.apply(v), model.faces, _heat(fit.residual, 3.0), size=size, rasteriser=rasteriser)]

@@ -275,7 +275,8 @@ def gmds(X: TexturedMesh, Y: TexturedMesh, *, n_samples: int = 100, seeds=None, 
     vx, vy = np.asarray(X.vertices, np.float64), np.asarray(Y.vertices, np.float64)
     tree_x_full = cKDTree(X_full.vertices)
     # X's vertices (the decimated ones) moved as the start moves the full mesh's nearest vertices
-    placed = start_full[tree_x_full.query(vx)[1]] + (vx - X_full.vertices[tree_x_full.query(vx)[1]])
+    near_full = tree_x_full.query(vx)[1]  # each (decimated) vertex's nearest vertex of the full X
+    placed = start_full[near_full] + (vx - X_full.vertices[near_full])
     if X is not X_full:  # vertex ids of the full X -> the decimated copy's nearest vertices
         tree_x = cKDTree(vx)
         if seeds is not None and len(seeds):
@@ -290,7 +291,7 @@ def gmds(X: TexturedMesh, Y: TexturedMesh, *, n_samples: int = 100, seeds=None, 
         region = np.asarray(region, bool)
         if region.shape != (X_full.n_vertices,):
             raise InputError("region", f"must be a boolean mask of X's {X_full.n_vertices} vertices, got {region.shape}")
-        allowed = region[tree_x_full.query(vx)[1]]
+        allowed = region[near_full]
     samples = farthest_points(vx, int(n_samples), seeds=seeds, allowed=allowed)
     N = len(samples)
     Fx = hx.distances(samples)  # (v_x, N)

@@ -34,6 +34,7 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.sparse as sp
 from scipy.spatial import cKDTree
+from scipy.spatial.transform import Rotation
 
 from mmbuild.errors import InputError
 from mmbuild.geometry.laplacian import SPDSolver
@@ -105,12 +106,8 @@ class SurfaceFit:
 
 
 def _rodrigues(w: np.ndarray) -> np.ndarray:
-    th = float(np.linalg.norm(w))
-    if th < 1e-12:
-        return np.eye(3)
-    k = w / th
-    K = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
-    return np.eye(3) + np.sin(th) * K + (1 - np.cos(th)) * K @ K
+    """The rotation matrix of a rotation vector ``w (3,)`` (axis times angle, radians)."""
+    return Rotation.from_rotvec(w).as_matrix()
 
 
 def _skew_rows(a: np.ndarray) -> np.ndarray:
@@ -295,7 +292,6 @@ def fit_surface(model, mesh: TexturedMesh, *, landmark_indices=None, landmark_si
 
     floor = 1e-3 * model_diam
     cos_max = float(np.cos(np.deg2rad(max_normal_angle)))
-    A_model = vertex_adjacency(model.faces, n)
     model_faces = model.faces
 
     # the iterations use an even subset of the model's vertices (the final matches use all)
@@ -316,7 +312,7 @@ def fit_surface(model, mesh: TexturedMesh, *, landmark_indices=None, landmark_si
 
     def cost_of(X, trim):
         j, ns, r, d, ok = matches(X, trim, sub)
-        w, sigma = _robust_weights(r, ok, floor)
+        w, _ = _robust_weights(r, ok, floor)
         return float(np.sum(w * r ** 2) / max(w.sum(), 1e-12)), w.sum() / sub.size
 
     def pose_iterations(T, alpha, n_iter, with_coeffs, lam_schedule, trim):
@@ -430,6 +426,7 @@ def fit_surface(model, mesh: TexturedMesh, *, landmark_indices=None, landmark_si
     refined = None
     V = X
     if refine:
+        A_model = vertex_adjacency(model.faces, n)
         L = sp.eye(n) - sp.diags(1.0 / np.maximum(np.asarray(A_model.sum(1)).ravel(), 1)) @ A_model
         LtL = (L.T @ L).tocsc()
         D = np.zeros_like(X)
