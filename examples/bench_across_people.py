@@ -16,13 +16,14 @@ noisy    4 people x 2 expressions, open mouths, 20° pose, 0.3 mm noise, ~8k
 person   1 person x 8 expressions
 ======== =========================================================================
 
-Each set is built with TPS only, the previous defaults and the current defaults, and scored
+Each set is built with TPS only, the defaults before issue 11, those of its first round and
+the current defaults (groupwise sliding, the template under the chin too), and scored
 as the correspondence spread on the ICT neutral face (per template vertex, the mean
 distance of its ground-truth points over the scans from their mean; mean and 95th
 percentile), the coverage (share of template vertices present over the scans), the share of
 the ICT narrow face crop's area the template reaches (its surface within 2 mm of a template
 vertex's anatomical point), the spread by distance to the nearest ICT landmark and by
-region, and the align + resample seconds per scan. Prints Markdown tables.
+region, and the align + slide + resample seconds per scan. Prints Markdown tables.
 
     python examples/bench_across_people.py                        # every set, 1024 px
     python examples/bench_across_people.py --quick                # small sets at 512 px
@@ -56,9 +57,12 @@ QUICK = {"neutral": 8, "expr": 4, "noisy": 4, "person": 1}  # people per set wit
 #: the alignment defaults before issue 11 (TPS interpolating the landmarks, flow on texture +
 #: mean curvature anchored at the landmarks, the landmark-hull template)
 PREVIOUS = {"align.landmark_noise": "off", "flow.skin_check": False, "flow.channels": ("texture", "curvature"),
-            "template.region": "face"}
-CONFIGS = {"tps": dict(PREVIOUS, **{"flow.enabled": False}), "previous": PREVIOUS, "new": {},
-           "new-all": {"template.region": "all"}}
+            "template.region": "face", "slide.rounds": 0}
+#: the defaults of the first issue-11 round (noisy-landmark TPS, flow only within a person,
+#: the template down to the jaw line, no sliding)
+ROUND1 = {"template.region": "shared", "slide.rounds": 0}
+CONFIGS = {"tps": dict(PREVIOUS, **{"flow.enabled": False}), "previous": PREVIOUS, "round1": ROUND1, "new": {},
+           "new-shared": {"template.region": "shared"}}
 DIST_BINS = (0.0, 3.0, 8.0, 15.0, 25.0, 40.0, np.inf)
 REGIONS = ("forehead", "eyes", "nose", "mouth/chin", "cheeks", "sides")
 
@@ -176,9 +180,10 @@ def _row(cells) -> str:
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--set", action="append", choices=list(SETS), help="sets to run (default: all)")
-    ap.add_argument("--configs", nargs="+", default=["tps", "previous", "new"], choices=list(CONFIGS),
-                    help="tps / previous: TPS only and the flow defaults before issue 11; new: the current "
-                         "defaults; new-all: with template_region='all' (under the chin too)")
+    ap.add_argument("--configs", nargs="+", default=["tps", "previous", "round1", "new"], choices=list(CONFIGS),
+                    help="tps / previous: TPS only and the flow defaults before issue 11; round1: the defaults "
+                         "of the first issue-11 round (no sliding, template down to the jaw line); new: the "
+                         "current defaults; new-shared: with template.region='shared'")
     ap.add_argument("--size", type=int, default=1024, help="UV image size (px)")
     ap.add_argument("--quick", action="store_true", help="fewer people per set, 512 px unless --size is given")
     ap.add_argument("--people", type=int, default=None, help="people per set (overrides the set)")
@@ -220,7 +225,7 @@ def main(argv=None) -> int:
                 res = build(scans, root / name, cfg, attributes=attrs)
                 wall = time.perf_counter() - t0
                 r = evaluate(data, res)
-                r["per_scan_s"] = (res.timings.get("align", 0.0) + res.timings.get("resample", 0.0)) / len(scans)
+                r["per_scan_s"] = sum(res.timings.get(k, 0.0) for k in ("align", "slide", "resample")) / len(scans)
                 r["wall"] = wall
                 r["n_scans"] = len(scans)
                 results[(name, cname)] = r
@@ -228,7 +233,7 @@ def main(argv=None) -> int:
                       f"{wall:.0f} s", file=sys.stderr)
     print(f"\nICT-FaceKit across people, UV {size}², seed {args.seed} (spread mm: mean / p95)\n")
     print(_row(["set", "config", "scans", "spread mean / p95", "coverage", "face area", "template vertices",
-                "align+resample s/scan"]))
+                "align+slide+resample s/scan"]))
     print(_row(["---"] * 8))
     for (name, cname), r in results.items():
         print(_row([name, cname, r["n_scans"], f"{r['mean']:.2f} / {r['p95']:.2f}", f"{r['coverage']:.2f}",

@@ -88,6 +88,10 @@ class BuildLayout:
     def alignment_map(self, name: str, group: str) -> Path:
         return self.scan(name) / f"map-{group}.npy"
 
+    def alignment_info(self, group: str) -> Path:
+        """What the alignment of group ``group`` did (``{"flow": bool}``)."""
+        return self.cache / f"align-{group}.json"
+
     def work_map(self, name: str) -> Path:
         return self.scan(name) / "map-work.npy"
 

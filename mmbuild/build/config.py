@@ -26,7 +26,7 @@ import numpy as np
 
 from mmbuild.errors import InputError
 
-__all__ = ["InputOptions", "CorrespondOptions", "UVOptions", "AlignOptions", "FlowOptions", "TemplateOptions",
+__all__ = ["InputOptions", "CorrespondOptions", "UVOptions", "AlignOptions", "FlowOptions", "SlideOptions", "TemplateOptions",
            "ModelOptions", "BuildConfig", "SECTIONS", "CACHE_VERSION"]
 
 #: bump to invalidate every cached intermediate
@@ -265,6 +265,47 @@ class FlowOptions(_Section):
 
 
 @dataclass(frozen=True)
+class SlideOptions(_Section):
+    """Groupwise sliding of the aligned maps along each scan's surface towards the group's
+    mean shape (``[slide]``, :mod:`mmbuild.model.sliding`): where the landmark warp only
+    interpolates or extrapolates (forehead, cheeks, the sides, under the chin) the surface
+    geometry decides, as much as the warp's own uncertainty there allows. Skipped where the
+    groupwise flow ran (one person's scans: the skin detail decided the whole map).
+
+    Attributes
+    ----------
+    rounds : int
+        Sliding steps (0 = off); the registered shapes are re-sampled after each.
+    components : int
+        Leading principal components of the group in the targets (0 = the Procrustes mean;
+        on ICT-FaceKit scans 3 components measured worse: 0.90 against 0.84 mm).
+    window : float
+        Gaussian window (mm) over which each displacement is solved.
+    step : float
+        Longest surface movement (mm) of one step.
+    prior : float
+        Error (mm) of the landmark warp at a hand-placed landmark...
+    prior_growth : float
+        ...growing by this much per mm of distance from the nearest one (the spread of the
+        landmark TPS across people on ICT-FaceKit: 0.25 mm near the landmarks, +0.035 mm
+        per mm away). The slide of each point is shrunk towards the warp by
+        ``prior² / (prior² + noise²)``, the noise measured within 3 mm of the landmarks
+        (:func:`mmbuild.model.sliding.slide_step`).
+    spacing : float
+        Sampling grid step (mm).
+    """
+
+    _name = "slide"
+    rounds: int = _opt(4, "int", 0, 50)
+    components: int = _opt(0, "int", 0, 1000)
+    window: float = _opt(10.0, "float", 0.1, 200.0)
+    step: float = _opt(4.0, "float", 0.01, 100.0)
+    prior: float = _opt(0.25, "float", 1e-3, 100.0)
+    prior_growth: float = _opt(0.035, "float", 0.0, 10.0)
+    spacing: float = _opt(2.0, "float", 0.1, 50.0)
+
+
+@dataclass(frozen=True)
 class TemplateOptions(_Section):
     """The template every scan is resampled onto (``[template]``).
 
@@ -275,11 +316,17 @@ class TemplateOptions(_Section):
     coverage : float
         A reference pixel joins the template region if at least this fraction of the scans
         covers it.
-    region : {"shared", "all", "face"}
+    region : {"all", "shared", "face"}
         ``"all"``: every reference pixel enough scans cover, except, beyond the landmark hull,
-        surface the cylinder sees end-on (normals within 45° of its axis); ``"shared"``: the
-        same down to the jaw line (not under the chin); ``"face"``: the landmark hull
-        extended up over the forehead.
+        surface the cylinder sees end-on (see ``end_on``); ``"shared"``: the same down to the
+        jaw line (not under the chin); ``"face"``: the landmark hull extended up over the
+        forehead.
+    end_on : float
+        Beyond the landmark hull, surface whose normal's component along the cylinder's
+        axis averages more than this over the scans is left out (0.6: normals within 53°
+        of the axis, e.g. under the chin). There a UV pixel spans more surface and the
+        landmark warp only extrapolates: on ICT-FaceKit scans the spread under the chin
+        grew from 1.0 mm (``|n_y|`` < 0.3) to 2.0 (0.5–0.6), 3.2 (0.6–0.7) and 8 mm (> 0.7).
     mesh : str or None
         A template mesh file with landmarks to use instead of the regular UV grid: it is
         placed and unwrapped like a scan and moved onto the reference landmarks by a TPS.
@@ -288,7 +335,8 @@ class TemplateOptions(_Section):
     _name = "template"
     spacing: float = _opt(4.0, "float", 0.25, 256.0)
     coverage: float = _opt(0.9, "float", 1e-6, 1.0)
-    region: str = _opt("shared", "choice", ("shared", "all", "face"))
+    region: str = _opt("all", "choice", ("all", "shared", "face"))
+    end_on: float = _opt(0.6, "float", 0.0, 1.0)
     mesh: str | None = _opt(None, "str?")
 
 
@@ -320,7 +368,7 @@ class ModelOptions(_Section):
 
 #: section name -> options class, in pipeline order
 SECTIONS = {"input": InputOptions, "correspond": CorrespondOptions, "uv": UVOptions, "align": AlignOptions,
-            "flow": FlowOptions, "template": TemplateOptions, "model": ModelOptions}
+            "flow": FlowOptions, "slide": SlideOptions, "template": TemplateOptions, "model": ModelOptions}
 
 
 def _section_field(name):
@@ -338,6 +386,7 @@ class BuildConfig:
     uv : UVOptions
     align : AlignOptions
     flow : FlowOptions
+    slide : SlideOptions
     template : TemplateOptions
     model : ModelOptions
 
@@ -353,6 +402,7 @@ class BuildConfig:
     uv: UVOptions = _section_field("uv")
     align: AlignOptions = _section_field("align")
     flow: FlowOptions = _section_field("flow")
+    slide: SlideOptions = _section_field("slide")
     template: TemplateOptions = _section_field("template")
     model: ModelOptions = _section_field("model")
 

@@ -20,7 +20,7 @@ import numpy as np
 from mmbuild.build.cache import BuildLayout, remove_stale_temporaries
 from mmbuild.build.config import BuildConfig
 from mmbuild.build.stages import (FaultLog, StageContext, align_stage, correspond_stage, export_stage, model_stage,
-                                  resample_stage, resolve_scans, template_stage, unwrap_stage)
+                                  resample_stage, resolve_scans, slide_stage, template_stage, unwrap_stage)
 from mmbuild.errors import MmbuildError
 from mmbuild.io import save_json, save_text
 from mmbuild.mesh import TexturedMesh
@@ -154,6 +154,8 @@ def build(scans, out, config: BuildConfig | None = None, *, attributes=None, pro
         alignment = align_stage(ctx, unwrapped, transferred)
     with _stage("template", timings):
         template = template_stage(ctx, alignment)
+    with _stage("slide", timings):
+        alignment = slide_stage(ctx, alignment, template)
     with _stage("resample", timings):
         registered = resample_stage(ctx, alignment, template)
     with _stage("model", timings):

@@ -9,6 +9,7 @@ from the cache (:class:`~mmbuild.build.cache.BuildLayout`).
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
 import logging
@@ -29,23 +30,20 @@ from mmbuild.build.config import CACHE_VERSION, BuildConfig
 from mmbuild.build.template import face_region, template_from_mesh
 from mmbuild.engine import LocalEngine
 from mmbuild.errors import SCAN_FAULTS, InputError, MmbuildError
-from mmbuild.io import save_npy, save_npz, save_text, write_failed
+from mmbuild.io import save_json, save_npy, save_npz, save_text, write_failed
 from mmbuild.io.checks import check_scan
 from mmbuild.io.scans import ScanSource, has_landmarks, load_source, source_label
 from mmbuild.mesh import TexturedMesh
 from mmbuild.uv.layout import UVLayout
-from mmbuild.uv.resample import Template, grid_template, resample
-from mmbuild.uv.scan import load_uv_images, save_uv_images, unwrap_scan
+from mmbuild.uv.resample import Template, bilinear, grid_template, resample
+from mmbuild.uv.scan import load_uv_images, load_uv_shape, save_uv_images, unwrap_scan
 
 __all__ = ["Scan", "FaultLog", "StageContext", "Unwrapped", "Alignment", "Resampled",
            "resolve_scans", "correspond_stage", "unwrap_one", "unwrap_stage", "align_stage", "template_stage",
-           "resample_one", "resample_stage", "scan_subjects", "model_stage", "export_stage"]
+           "slide_stage", "resample_one", "resample_stage", "scan_subjects", "model_stage", "export_stage"]
 
 log = logging.getLogger(__name__)
 
-#: beyond the landmarks the shared template region keeps the surface facing the cylinder's
-#: side more than its axis (|n_y| <= cos 45°)
-_END_ON = float(np.sqrt(0.5))
 #: a scan that covers less than this share of the template is refused
 _MIN_TEMPLATE_SHARE = 0.05
 
@@ -389,13 +387,15 @@ def _process_rasteriser():
 @dataclass(frozen=True, eq=False)
 class Alignment:
     """The aligned group: its scans, which have hand-placed landmarks, the reference landmark
-    pixels ``(L, 2)``, the group key naming the cached maps, and the flow history."""
+    pixels ``(L, 2)``, the group key naming the cached maps, the flow history and whether
+    the groupwise flow ran (it does where the scans' skin detail agrees)."""
 
     scans: list
     trusted: np.ndarray
     ref_lm: np.ndarray
     group: str
     history: list
+    flowed: bool = False
 
     @property
     def names(self) -> list[str]:
@@ -423,10 +423,12 @@ def align_stage(ctx: StageContext, unwrapped: list[Unwrapped], transferred: dict
         ref_lm = reference_landmarks(lm_px[trusted] if trusted.any() else lm_px)
         key = hash_json({"keys": [u.key for u in group], "cfg": ctx.cfg.align_key()})
         history = []
+        info = ctx.paths.alignment_info(key)
         try:
-            if not all(ctx.paths.alignment_map(u.scan.name, key).exists() for u in group):
-                history = _align_group(ctx, group, trusted, lm_px, ref_lm, key, images, transferred)
-            return Alignment(group, trusted, ref_lm, key, history)
+            if not (info.exists() and all(ctx.paths.alignment_map(u.scan.name, key).exists() for u in group)):
+                history, flowed = _align_group(ctx, group, trusted, lm_px, ref_lm, key, images, transferred)
+                save_json(info, {"flow": bool(flowed)})
+            return Alignment(group, trusted, ref_lm, key, history, bool(json.loads(info.read_text()).get("flow", False)))
         except _ScanFault as fault:
             images.clear()
             ctx.faults.record(group[fault.index].scan, "align", fault.error)
@@ -435,7 +437,8 @@ def align_stage(ctx: StageContext, unwrapped: list[Unwrapped], transferred: dict
 
 
 def _align_group(ctx: StageContext, group, trusted, lm_px, ref_lm, key: str, images, transferred) -> list:
-    """TPS + groupwise flow of the whole group; returns the flow history.
+    """TPS + groupwise flow of the whole group; returns the flow history and whether the
+    flow ran.
 
     Raises
     ------
@@ -502,7 +505,7 @@ def _align_group(ctx: StageContext, group, trusted, lm_px, ref_lm, key: str, ima
             if old != work[j]:
                 old.unlink()
         os.replace(work[j], paths.alignment_map(names[j], key))
-    return ares.history
+    return ares.history, ares.flowed
 
 
 def _feature_control_points(ctx: StageContext, group, trusted, lm_px, ref_lm, transferred) -> dict:
@@ -595,7 +598,7 @@ def template_stage(ctx: StageContext, alignment: Alignment) -> Template:
     covered = coverage >= cfg.template.coverage * len(alignment.scans)
     # beyond the landmarks, where the cylinder sees the surface end-on (under the chin, the
     # top of the head) a UV pixel spans millimetres of surface and nothing anchors the map
-    facing = axial / np.maximum(coverage, 1) <= _END_ON if end_on else None
+    facing = axial / np.maximum(coverage, 1) <= cfg.template.end_on if end_on else None
     region = face_region(covered, alignment.ref_lm, cfg.template.region, facing=facing)
     if cfg.template.mesh:
         return template_from_mesh(cfg.template.mesh, ctx.layout, alignment.ref_lm, size)
@@ -613,6 +616,88 @@ def _coverage_part(ctx: TaskContext, group: str, end_on: bool, name: str):
         nrm = warp_image(im.normals, m, mask=im.mask)
         axial = np.where(wm, np.abs(np.nan_to_num(nrm[:, :, 1])), 0.0)
     return wm.astype(np.float64), axial
+
+
+# --------------------------------------------------------------------------------------
+# stage 3b: groupwise sliding of the maps along the surfaces
+# --------------------------------------------------------------------------------------
+
+def slide_stage(ctx: StageContext, alignment: Alignment, template: Template) -> Alignment:
+    """Slide every aligned map along its scan's surface towards the group's model
+    (``[slide]``, :func:`mmbuild.model.sliding.slide_step`); the slid maps are cached
+    under a group key of their own. With ``slide.rounds = 0`` the alignment is returned
+    unchanged."""
+    from scipy.spatial import cKDTree
+
+    from mmbuild.align.groupwise import pixels_per_mm
+    from mmbuild.align.warps import coarse_axis
+    from mmbuild.model.sliding import slide_step
+
+    cfg, paths, size = ctx.cfg, ctx.paths, ctx.size
+    sl = cfg.slide
+    if sl.rounds == 0 or len(alignment.scans) < 2 or alignment.flowed:
+        # where the flow ran (one person's scans) it already decided the whole map
+        return alignment
+    d = cfg.to_dict()
+    key = hash_json({"group": alignment.group, "slide": d["slide"], "template": d["template"]})
+    names = alignment.names
+    if all(paths.alignment_map(nm, key).exists() for nm in names):
+        return dataclasses.replace(alignment, group=key)
+    ppm = pixels_per_mm(ctx.layout, size)
+    stride = max(1, int(round(sl.spacing * ppm)))
+    ys, xs = coarse_axis(size[0], stride), coarse_axis(size[1], stride)
+    grid = np.stack(np.meshgrid(xs, ys), -1)  # (h, w, 2) reference pixels
+    h, w = grid.shape[:2]
+    near = cKDTree(template.pixels).query(grid.reshape(-1, 2))[0]
+    region = (near <= max(cfg.template.spacing, stride)).reshape(h, w)
+    n = len(names)
+    d_mm = cKDTree(alignment.ref_lm).query(grid.reshape(-1, 2))[0].reshape(h, w) / ppm
+    prior_px = np.broadcast_to((sl.prior + sl.prior_growth * d_mm) * ppm / stride, (n, h, w)).copy()
+    trusted = alignment.trusted if alignment.trusted.any() else np.ones(n, bool)
+    calibrate = trusted[:, None, None] & (d_mm < 3.0)[None]
+    shift = np.zeros((n, h, w, 2))  # grid pixels moved from the aligned maps' sample points
+    sample = partial(_slide_sample, ctx.task, alignment.group)
+    for r in range(sl.rounds):
+        where = grid[None] + shift * stride
+        out = ctx.engine.map(sample, list(zip(names, where)), desc=f"slide {r + 1}/{sl.rounds}")
+        step = slide_step(np.stack([o[0] for o in out]), np.stack([o[1] for o in out]), region,
+                          n_components=sl.components, sigma_px=sl.window * ppm / stride, max_step_mm=sl.step,
+                          current=shift, prior_px=prior_px, calibrate=calibrate,
+                          mode="rigid" if cfg.model.gpa == "rigid" else "similarity")
+        shift = shift + step.displacement
+        log.info("slide %d/%d: %.3f mm from the group's model, %.3f mm of it along the surfaces (%.3f mm at the "
+                 "landmarks)", r + 1, sl.rounds, step.residual_mm, step.tangential_mm, step.noise_mm)
+    ctx.engine.map(partial(_slide_write, ctx.task, alignment.group, key, stride), list(zip(names, shift * stride)),
+                   desc="slide maps")
+    return dataclasses.replace(alignment, group=key)
+
+
+def _slide_sample(ctx: TaskContext, group: str, item):
+    """A scan's registered surface ``(h, w, 3)`` and its validity at reference pixels ``where``."""
+    name, where = item
+    m = np.load(ctx.paths.alignment_map(name, group), allow_pickle=False)
+    shape, mask = load_uv_shape(ctx.paths.uv_images(name))
+    src, ok = bilinear(m, where.reshape(-1, 2), mask=np.isfinite(m).all(2))
+    pts, valid = bilinear(shape, src, mask=mask)
+    valid &= ok
+    return np.nan_to_num(pts).reshape(where.shape[:2] + (3,)), valid.reshape(where.shape[:2])
+
+
+def _slide_write(ctx: TaskContext, group: str, key: str, stride: int, item) -> None:
+    """A scan's map composed with its slide ``(h, w, 2)`` (reference pixels, on the coarse grid)."""
+    import cv2
+
+    from mmbuild.align.warps import identity_map, upsample_coarse
+
+    name, shift = item
+    m = np.load(ctx.paths.alignment_map(name, group), allow_pickle=False)
+    at = identity_map(m.shape) + upsample_coarse(shift, m.shape, stride)
+    new = cv2.remap(np.ascontiguousarray(m, np.float32), at[..., 0], at[..., 1], cv2.INTER_LINEAR,
+                    borderMode=cv2.BORDER_REPLICATE)
+    for old in ctx.paths.scan(name).glob("map-*.npy"):
+        if old.name not in (f"map-{group}.npy", f"map-{key}.npy", "map-work.npy"):
+            old.unlink()
+    save_npy(ctx.paths.alignment_map(name, key), new)
 
 
 # --------------------------------------------------------------------------------------

@@ -33,7 +33,7 @@ from mmbuild.uv.layout import UVLayout, auto_layout, unwrap
 from mmbuild.uv.placement import Placement, place
 from mmbuild.uv.rasterise import Rasterisation, UVRasteriser, interpolate, sample_texture
 
-__all__ = ["UVImages", "unwrap_scan", "save_uv_images", "load_uv_images", "preview_image"]
+__all__ = ["UVImages", "unwrap_scan", "save_uv_images", "load_uv_images", "load_uv_shape", "preview_image"]
 
 log = logging.getLogger(__name__)
 
@@ -267,13 +267,7 @@ def load_uv_images(json_path) -> UVImages:
     """
     from mmbuild.io import load_image
 
-    json_path = Path(json_path)
-    try:
-        meta = json.loads(json_path.read_text())
-    except FileNotFoundError:
-        raise InputError(json_path, "file not found") from None
-    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-        raise InputError(json_path, f"not a valid UV image sidecar ({exc})") from None
+    json_path, meta = _read_sidecar(json_path)
     folder = json_path.parent
     try:
         files = meta["files"]
@@ -295,3 +289,32 @@ def load_uv_images(json_path) -> UVImages:
     return UVImages(shape=shape, normals=normals, mask=mask, texture=texture, layout=layout,
                     placement=placement, fold_fraction=float(meta["fold_fraction"]), extras=extras,
                     raster=None, name=meta["name"])
+
+
+def _read_sidecar(json_path) -> tuple[Path, dict]:
+    json_path = Path(json_path)
+    try:
+        return json_path, json.loads(json_path.read_text())
+    except FileNotFoundError:
+        raise InputError(json_path, "file not found") from None
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise InputError(json_path, f"not a valid UV image sidecar ({exc})") from None
+
+
+def load_uv_shape(json_path) -> tuple[np.ndarray, np.ndarray]:
+    """Only the shape image and the mask of :func:`load_uv_images` (two files instead of four).
+
+    Returns
+    -------
+    shape : (H, W, 3) float32
+    mask : (H, W) bool
+    """
+    from mmbuild.io import load_image
+
+    json_path, meta = _read_sidecar(json_path)
+    try:
+        files = meta["files"]
+        mask_file, shape_file = files["mask"], files["shape"]
+    except (KeyError, TypeError) as exc:
+        raise InputError(json_path, f"missing or malformed field ({exc})") from None
+    return load_image(json_path.parent / shape_file), load_image(json_path.parent / mask_file)[:, :, 0] > 0.5
