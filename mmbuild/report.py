@@ -106,10 +106,27 @@ def _thumb(img: np.ndarray, size: int = 160) -> np.ndarray:
     return np.clip(cv2.resize(img, (max(1, int(w * s)), max(1, int(h * s))), interpolation=cv2.INTER_AREA), 0, 1)
 
 
+def _warped_thumb(img: np.ndarray, map_xy: np.ndarray, size: int = 160) -> np.ndarray:
+    """:func:`_thumb` of ``img`` warped by ``map_xy`` (reference -> image pixels), warped at the
+    thumbnail's size."""
+    import cv2
+
+    small = _thumb(img, size)
+    h, w = map_xy.shape[:2]
+    fy, fx = small.shape[0] / img.shape[0], small.shape[1] / img.shape[1]
+    m = cv2.resize(np.ascontiguousarray(map_xy, np.float32), (max(1, int(w * size / max(h, w))),
+                                                              max(1, int(h * size / max(h, w)))),
+                   interpolation=cv2.INTER_AREA)
+    mx = (m[..., 0] + 0.5) * fx - 0.5
+    my = (m[..., 1] + 0.5) * fy - 0.5
+    out = cv2.remap(small, mx.astype(np.float32), my.astype(np.float32), cv2.INTER_LINEAR,
+                    borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+    return np.clip(out, 0, 1)
+
+
 def _contact_sheet(build_dir: Path, model, folder: Path, rasteriser) -> list:
     """Per registered scan: UV texture before / after alignment (when the cache holds them) and
     the registered mesh coloured by its distance to the model's reconstruction."""
-    from mmbuild.align.warps import warp_image
     from mmbuild.uv.render import render_mesh
 
     reg = build_dir / "correspondence" / "registered.npz"
@@ -120,6 +137,11 @@ def _contact_sheet(build_dir: Path, model, folder: Path, rasteriser) -> list:
     if shapes.shape[1] != model.n_vertices:
         return []
     folder.mkdir(parents=True, exist_ok=True)
+    group = None  # the maps the build resampled through (cache/alignment.json)
+    try:
+        group = json.loads((build_dir / "cache" / "alignment.json").read_text())["group"]
+    except (OSError, ValueError, KeyError, TypeError):
+        pass
     rows = []
     for j, name in enumerate(names):
         row = {"name": name, "before": None, "after": None, "residual": None, "rms": None}
@@ -130,15 +152,15 @@ def _contact_sheet(build_dir: Path, model, folder: Path, rasteriser) -> list:
                 t = load_image(tex[0])
                 write_image(folder / f"{name}.uv.png", _thumb(t))
                 row["before"] = f"scans/{name}.uv.png"
-                maps = sorted(cache.glob("map-*.npy"))
-                if maps:
+                maps = [cache / f"map-{group}.npy"] if group else sorted(cache.glob("map-*.npy"))
+                if maps and maps[0].is_file():
                     m = np.load(maps[0], allow_pickle=False)
-                    write_image(folder / f"{name}.aligned.png", _thumb(warp_image(t[..., :3], m)))
+                    write_image(folder / f"{name}.aligned.png", _warped_thumb(t[..., :3], m))
                     row["after"] = f"scans/{name}.aligned.png"
             except (OSError, ValueError, InputError) as exc:
                 log.warning("report: no UV thumbnails for %s (%s)", name, exc)
         p = present[j]
-        proj = model.project(np.nan_to_num(shapes[j]), mask=p, align=True)
+        proj = model.project(np.nan_to_num(shapes[j]), mask=p, align=True, tol=1e-6, max_iter=20)
         rec = proj.to_model.inverse().apply(model.instance(proj.alpha)[0])
         d = np.where(p, np.linalg.norm(rec - shapes[j], axis=1), np.nan)
         row["rms"] = float(np.sqrt(np.nanmean(d ** 2)))

@@ -852,12 +852,14 @@ def local_residual(ref_pixels: np.ndarray, residual: np.ndarray, size, *, radius
     phi = np.exp(-d2 / (2 * radius ** 2))
     coef = np.linalg.solve(phi + ridge * np.eye(len(c)), r)
     xs, ys = coarse_axis(w, stride), coarse_axis(h, stride)
-    gx, gy = np.meshgrid(xs, ys)
-    g = np.stack([gx.ravel(), gy.ravel()], 1)
-    out = np.empty((len(g), 2))
-    step = max(1, 2_000_000 // max(1, len(c)))  # bounds the (points, landmarks) kernel block
-    for a in range(0, len(g), step):
-        q = g[a:a + step]
-        d2 = (q[:, None, 0] - c[None, :, 0]) ** 2 + (q[:, None, 1] - c[None, :, 1]) ** 2
-        out[a:a + step] = np.exp(-d2 / (2 * radius ** 2)) @ coef
-    return upsample_coarse(out.reshape(ys.size, xs.size, 2), (h, w), stride).astype(np.float32)
+    out = np.zeros((ys.size, xs.size, 2))
+    # each landmark's Gaussian added within 6 radii of it (beyond, it is below 1e-7)
+    reach = 6.0 * radius
+    for (cx, cy), k in zip(c, coef):
+        i0, i1 = np.searchsorted(ys, [cy - reach, cy + reach])
+        j0, j1 = np.searchsorted(xs, [cx - reach, cx + reach])
+        if i0 >= i1 or j0 >= j1:
+            continue
+        g = np.exp(-((ys[i0:i1, None] - cy) ** 2 + (xs[None, j0:j1] - cx) ** 2) / (2 * radius ** 2))
+        out[i0:i1, j0:j1] += g[:, :, None] * k
+    return upsample_coarse(out, (h, w), stride).astype(np.float32)

@@ -156,6 +156,7 @@ def build(scans, out, config: BuildConfig | None = None, *, attributes=None, pro
         template = template_stage(ctx, alignment)
     with _stage("slide", timings):
         alignment = slide_stage(ctx, alignment, template)
+    save_json(paths.cache / "alignment.json", {"group": alignment.group})  # the maps resampled through
     with _stage("resample", timings):
         registered = resample_stage(ctx, alignment, template)
     with _stage("model", timings):

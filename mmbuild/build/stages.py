@@ -36,7 +36,7 @@ from mmbuild.io.scans import ScanSource, has_landmarks, load_source, source_labe
 from mmbuild.mesh import TexturedMesh
 from mmbuild.uv.layout import UVLayout
 from mmbuild.uv.resample import Template, bilinear, grid_template, resample
-from mmbuild.uv.scan import load_uv_images, load_uv_shape, save_uv_images, unwrap_scan
+from mmbuild.uv.scan import load_uv_images, load_uv_parts, save_uv_images, unwrap_scan
 
 __all__ = ["Scan", "FaultLog", "StageContext", "Unwrapped", "Alignment", "Resampled",
            "resolve_scans", "correspond_stage", "unwrap_one", "unwrap_stage", "align_stage", "template_stage",
@@ -44,6 +44,9 @@ __all__ = ["Scan", "FaultLog", "StageContext", "Unwrapped", "Alignment", "Resamp
 
 log = logging.getLogger(__name__)
 
+#: with ``model.pca = "auto"`` on a cluster, the PCA runs over blocks on disk above this many
+#: bytes of registered shapes
+_STREAMED_BYTES = 1 << 30
 #: a scan that covers less than this share of the template is refused
 _MIN_TEMPLATE_SHARE = 0.05
 
@@ -452,11 +455,21 @@ def _align_group(ctx: StageContext, group, trusted, lm_px, ref_lm, key: str, ima
     if cfg.align.feature_matches and trusted.any() and not trusted.all():
         extra = _feature_control_points(ctx, group, trusted, lm_px, ref_lm, transferred)
     work = {j: paths.work_map(names[j]) for j in range(n)}
+    # each round of the flow reads every scan twice: its flow image is made from the UV
+    # images (four EXR files) once and kept beside them until the alignment is done
+    feature = {j: paths.scan(names[j]) / "flow-feature.npz" for j in range(n)}
+    for f in feature.values():  # never one left by an interrupted alignment
+        f.unlink(missing_ok=True)
 
     def load(j):
-        im = images(names[j])
-        return flow_feature(im.texture, im.normals, channels=cfg.flow.channels,
-                            curvature=im.extras.get("_mean_curvature")), im.mask
+        if not feature[j].exists():
+            im = images(names[j])
+            f = flow_feature(im.texture, im.normals, channels=cfg.flow.channels,
+                             curvature=im.extras.get("_mean_curvature"))
+            save_npz(feature[j], {"feature": f, "mask": im.mask})
+            return f, im.mask
+        with np.load(feature[j], allow_pickle=False) as z:
+            return z["feature"], z["mask"]
 
     fl, al = cfg.flow, cfg.align
     flow_kwargs = {"method": fl.method, "preset": fl.preset, "max_flow_px": fl.max * cfg.uv.size * fl.scale,
@@ -500,6 +513,9 @@ def _align_group(ctx: StageContext, group, trusted, lm_px, ref_lm, key: str, ima
     except TPSFailure as exc:
         raise _ScanFault(exc.index, InputError(group[exc.index].scan.label,
                                                f"its landmark thin-plate spline failed ({exc.error})")) from None
+    finally:
+        for f in feature.values():
+            f.unlink(missing_ok=True)
     for j in range(n):
         for old in paths.scan(names[j]).glob("map-*.npy"):
             if old != work[j]:
@@ -609,11 +625,11 @@ def _coverage_part(ctx: TaskContext, group: str, end_on: bool, name: str):
     """One scan's part of the template coverage: its warped mask ``(H, W)`` and, with
     ``end_on``, how much its warped normals face the cylinder's axis (else 0)."""
     m = np.load(ctx.paths.alignment_map(name, group), allow_pickle=False)
-    im = load_uv_images(ctx.paths.uv_images(name))
-    wm = warp_mask(im.mask, m)
+    im = load_uv_parts(ctx.paths.uv_images(name), ("mask", "normal") if end_on else ("mask",))
+    wm = warp_mask(im["mask"], m)
     axial = 0.0
     if end_on:
-        nrm = warp_image(im.normals, m, mask=im.mask)
+        nrm = warp_image(im["normal"], m, mask=im["mask"])
         axial = np.where(wm, np.abs(np.nan_to_num(nrm[:, :, 1])), 0.0)
     return wm.astype(np.float64), axial
 
@@ -676,7 +692,8 @@ def _slide_sample(ctx: TaskContext, group: str, item):
     """A scan's registered surface ``(h, w, 3)`` and its validity at reference pixels ``where``."""
     name, where = item
     m = np.load(ctx.paths.alignment_map(name, group), allow_pickle=False)
-    shape, mask = load_uv_shape(ctx.paths.uv_images(name))
+    im = load_uv_parts(ctx.paths.uv_images(name), ("shape", "mask"))
+    shape, mask = im["shape"], im["mask"]
     src, ok = bilinear(m, where.reshape(-1, 2), mask=np.isfinite(m).all(2))
     pts, valid = bilinear(shape, src, mask=mask)
     valid &= ok
@@ -848,7 +865,8 @@ def model_stage(ctx: StageContext, res: Resampled, scans: list[Scan] = ()):
                         {k: v[:, idx] for k, v in res.extras.items()}, template, res.template_ids[idx])
     ids = np.flatnonzero(identity)
     solver = None
-    if cfg.model.pca == "streamed" or (cfg.model.pca == "auto" and not ctx.in_process and len(ids) >= 100):
+    big = len(ids) * res.shapes.shape[1] * 3 * 8 > _STREAMED_BYTES
+    if cfg.model.pca == "streamed" or (cfg.model.pca == "auto" and not ctx.in_process and big):
         from mmbuild.model.streamed import StreamedSolver
 
         solver = StreamedSolver(ctx.paths.cache / "pca", engine=ctx.engine)
@@ -900,6 +918,8 @@ def export_stage(ctx: StageContext, model, res: Resampled, scans: list[Scan] = (
 
 def _complete(model, shape: np.ndarray, present: np.ndarray) -> np.ndarray:
     """Fill missing vertices with the model's reconstruction (placed frame)."""
-    proj = model.project(np.nan_to_num(shape), mask=present, align=True)
+    # the pose / shape alternation to 1e-6 of the face's size (20 rounds at most; the
+    # default 1e-12 takes up to 100): far below a vertex's noise
+    proj = model.project(np.nan_to_num(shape), mask=present, align=True, tol=1e-6, max_iter=20)
     rec = model.instance(proj.alpha)[0]
     return proj.to_model.inverse().apply(rec)

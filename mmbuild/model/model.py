@@ -337,10 +337,13 @@ class Model:
 
     # ---- analysis ---------------------------------------------------------------------
     @staticmethod
-    def _solver(components: np.ndarray, variances: np.ndarray, present: np.ndarray, ridge: float):
-        """Least-squares solver for coefficients (unnormalised) over present vertices."""
+    def _solver(components: np.ndarray, variances: np.ndarray, present: np.ndarray, ridge: float,
+                U: np.ndarray | None = None):
+        """Least-squares solver for coefficients (unnormalised) over present vertices (``U``:
+        the present part of the basis as ``(k, 3p)``, when the caller has it)."""
         k = components.shape[0]
-        U = components[:, present, :].reshape(k, -1)  # (k, 3p)
+        if U is None:
+            U = np.ascontiguousarray(components[:, present, :]).reshape(k, -1)  # (k, 3p)
         if k == 0:
             return lambda d: np.zeros(0)
         full = bool(present.all())
@@ -410,15 +413,22 @@ class Model:
             raise InputError("vertices", "present vertices contain NaN/inf")
         if not (np.isfinite(ridge) and ridge >= 0):
             raise InputError("ridge", f"must be finite and non-negative, got {ridge!r}")
-        solve = self._solver(self.shape_components, self.shape_variances, p, ridge)
         mean_p = self.mean_shape[p]
-        comps_p = self.shape_components[:, p, :]
+        # one contiguous (k, 3p) copy of the present part of the basis, for the solver and the
+        # reconstruction at every alternation below
+        U_p = (self.shape_components.reshape(self.n_shape_components, -1) if p.all() else
+               np.ascontiguousarray(self.shape_components[:, p, :]).reshape(self.n_shape_components, -1))
+        solve = self._solver(self.shape_components, self.shape_variances, p, ridge, U=U_p)
+
+        def reconstruct(c):
+            return mean_p + (c @ U_p).reshape(-1, 3)
+
         mode = self.alignment if align else "none"
         T = Similarity.identity()
         vp = v[p]
         if mode == "none":
             c = solve(vp - mean_p)
-            recon = mean_p + np.tensordot(c, comps_p, axes=1)
+            recon = reconstruct(c)
         else:
             radius = float(np.sqrt(np.mean(np.sum((mean_p - mean_p.mean(0)) ** 2, axis=1)))) or 1.0
             recon = mean_p
@@ -426,7 +436,7 @@ class Model:
             for _ in range(max_iter):
                 T = _umeyama(vp, recon, None, mode == "similarity")
                 c = solve(T.apply(vp) - mean_p)
-                new = mean_p + np.tensordot(c, comps_p, axes=1)
+                new = reconstruct(c)
                 change = float(np.sqrt(np.mean(np.sum((new - recon) ** 2, axis=1))))
                 recon = new
                 if change <= tol * radius:

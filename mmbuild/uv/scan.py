@@ -33,7 +33,7 @@ from mmbuild.uv.layout import UVLayout, auto_layout, unwrap
 from mmbuild.uv.placement import Placement, place
 from mmbuild.uv.rasterise import Rasterisation, UVRasteriser, interpolate, sample_texture
 
-__all__ = ["UVImages", "unwrap_scan", "save_uv_images", "load_uv_images", "load_uv_shape", "preview_image"]
+__all__ = ["UVImages", "unwrap_scan", "save_uv_images", "load_uv_images", "load_uv_parts", "preview_image"]
 
 log = logging.getLogger(__name__)
 
@@ -301,20 +301,32 @@ def _read_sidecar(json_path) -> tuple[Path, dict]:
         raise InputError(json_path, f"not a valid UV image sidecar ({exc})") from None
 
 
-def load_uv_shape(json_path) -> tuple[np.ndarray, np.ndarray]:
-    """Only the shape image and the mask of :func:`load_uv_images` (two files instead of four).
+def load_uv_parts(json_path, parts=("shape", "mask")) -> dict:
+    """Some of the images of :func:`load_uv_images` (fewer files read).
+
+    Parameters
+    ----------
+    json_path : path-like
+        The ``NAME.json`` sidecar.
+    parts : sequence of {"shape", "normal", "texture", "mask"}
 
     Returns
     -------
-    shape : (H, W, 3) float32
-    mask : (H, W) bool
+    dict
+        ``"shape"``, ``"normal"`` ``(H, W, 3)``, ``"texture"`` ``(H, W, C)`` float32 and
+        ``"mask"`` ``(H, W)`` bool, those asked for.
     """
     from mmbuild.io import load_image
 
     json_path, meta = _read_sidecar(json_path)
-    try:
-        files = meta["files"]
-        mask_file, shape_file = files["mask"], files["shape"]
-    except (KeyError, TypeError) as exc:
-        raise InputError(json_path, f"missing or malformed field ({exc})") from None
-    return load_image(json_path.parent / shape_file), load_image(json_path.parent / mask_file)[:, :, 0] > 0.5
+    out = {}
+    for part in parts:
+        if part not in ("shape", "normal", "texture", "mask"):
+            raise ValueError(f"unknown UV image part {part!r}")
+        try:
+            name = meta["files"][part]
+        except (KeyError, TypeError) as exc:
+            raise InputError(json_path, f"missing or malformed field ({exc})") from None
+        img = load_image(json_path.parent / name)
+        out[part] = img[:, :, 0] > 0.5 if part == "mask" else img
+    return out
