@@ -668,7 +668,7 @@ def slide_stage(ctx: StageContext, alignment: Alignment, template: Template) -> 
     region = (near <= max(cfg.template.spacing, stride)).reshape(h, w)
     n = len(names)
     d_mm = cKDTree(alignment.ref_lm).query(grid.reshape(-1, 2))[0].reshape(h, w) / ppm
-    prior_px = np.broadcast_to((sl.prior + sl.prior_growth * d_mm) * ppm / stride, (n, h, w)).copy()
+    prior_px = (sl.prior + sl.prior_growth * d_mm) * ppm / stride
     trusted = alignment.trusted if alignment.trusted.any() else np.ones(n, bool)
     calibrate = trusted[:, None, None] & (d_mm < 3.0)[None]
     shift = np.zeros((n, h, w, 2))  # grid pixels moved from the aligned maps' sample points

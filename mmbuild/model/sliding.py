@@ -195,7 +195,7 @@ def slide_step(points: np.ndarray, valid: np.ndarray, region: np.ndarray, *, n_c
     residual_mm = float(np.sqrt((resid_al[pres] ** 2).sum(1).mean()))
     cur = np.zeros((N, h, w, 2)) if current is None else np.asarray(current, np.float64)
     full = np.zeros((N, h, w, 2))
-    metric = np.zeros((N, h, w, 3))
+    scale2 = np.zeros((N, h, w))  # (mm per grid pixel)², from the windowed metric
     tang = []
     for i in range(N):
         # the residual back in the scan's frame: aligned = s x R^T + t, so dx = da R / s
@@ -215,8 +215,8 @@ def slide_step(points: np.ndarray, valid: np.ndarray, region: np.ndarray, *, n_c
         dy = (axx * by - axy * bx) / det
         full[i, :, :, 0] = np.where(use[i], dx, 0.0)
         full[i, :, :, 1] = np.where(use[i], dy, 0.0)
-        metric[i] = np.stack([axx, axy, ayy], -1)
-        tang.append(np.sqrt(np.maximum((gx * dx[..., None] + gy * dy[..., None]) ** 2, 0).sum(2)))
+        scale2[i] = 0.5 * (axx + ayy)
+        tang.append(np.linalg.norm(gx * dx[..., None] + gy * dy[..., None], axis=2))
     tang = np.stack(tang)
     noise_mm = float("nan")
     if prior_px is not None:
@@ -224,7 +224,6 @@ def slide_step(points: np.ndarray, valid: np.ndarray, region: np.ndarray, *, n_c
         if cal is None or not cal.any():
             raise ValueError("prior_px needs calibrate: points whose correspondence is known")
         noise_mm = float(np.sqrt((tang[cal] ** 2).mean()))
-        scale2 = 0.5 * (metric[..., 0] + metric[..., 2])  # (mm per grid pixel)²
         p2 = np.broadcast_to(np.asarray(prior_px, np.float64), (N, h, w)) ** 2 * scale2
         shrink = p2 / (p2 + noise_mm ** 2)
         step = shrink[..., None] * (cur + full) - cur
