@@ -229,8 +229,9 @@ def main(argv=None) -> int:
                 r["wall"] = wall
                 r["n_scans"] = len(scans)
                 results[(name, cname)] = r
-                print(f"  {name} / {cname}: {r['mean']:.3f} / {r['p95']:.3f} mm, area {r['area']:.2f}, "
-                      f"{wall:.0f} s", file=sys.stderr)
+                stages = ", ".join(f"{k} {res.timings.get(k, 0.0):.1f}" for k in ("align", "slide", "resample"))
+                print(f"  {name} / {cname}: {r['mean']:.3f} / {r['p95']:.3f} mm, area {r['area']:.3f}, "
+                      f"{wall:.0f} s ({stages} s)", file=sys.stderr)
     print(f"\nICT-FaceKit across people, UV {size}², seed {args.seed} (spread mm: mean / p95)\n")
     print(_row(["set", "config", "scans", "spread mean / p95", "coverage", "face area", "template vertices",
                 "align+slide+resample s/scan"]))

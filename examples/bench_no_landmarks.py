@@ -3,8 +3,9 @@
 The scans are as hard as issue 12 asks: ICT-FaceKit people (identity weights ~ N(0, 1.5²)),
 each freshly remeshed to 8k–60k vertices (log-uniform), a random rigid pose of up to 20°
 about a uniformly random axis plus up to 50 mm translation, 0.1–0.3 mm noise along the
-normals, and a per-person skin tone (the procedural ICT albedo multiplied by random
-per-channel gains, brightness and a tint, so colour-based functions differ between people).
+normals, and a per-person painted skin (its own pores, spots, tone waves and brow / lip shading,
+``make_ict_scan(texture_seed=...)``, then random per-channel gains, brightness and a tint), so
+no skin detail corresponds between people.
 
 Rows:
 
@@ -21,9 +22,10 @@ built without landmarks, all scans for the first row), and seconds of the corres
 stage per scan that needed it.
 
 ``--person`` instead builds 8 expression scans of one person (only the neutral one
-landmarked) with functional maps, with maps + GMDS (``correspond.mode = "gmds"``) and with
-``feature_matches``; ``--stage correspond`` measures the
-landmark transfer alone (no build: faster, for iterating).
+landmarked) with the default registration, with functional maps (``correspond.mode =
+"pairwise"``), with maps + GMDS (``"gmds"``) and with maps + ``feature_matches``.
+``--stage correspond`` measures the landmark transfer alone (no build: faster, for iterating;
+``--method fmaps`` for the maps).
 
     python examples/bench_no_landmarks.py                    # 20 people, 1024²
     python examples/bench_no_landmarks.py --quick            # 6 people, 512²
@@ -82,7 +84,8 @@ def hard_scans(data, n: int, *, seed: int = 12, texture_size: int = 1024, v_rang
         pose = random_rigid(rng)
         m, t = ict.make_ict_scan(data, identity=ident, expression=expr, n_vertices=nv,
                                  noise_mm=rng.uniform(0.1, 0.3), pose=pose, seed=seed * 1000 + i,
-                                 texture_size=texture_size, name=f"p{i:02d}")
+                                 texture_size=texture_size, name=f"p{i:02d}",
+                                 texture_seed=seed * 1000 + (0 if same_person else i))
         tone = np.random.default_rng(seed * 7919 + (0 if same_person else i))
         m = m.replace(texture=skin_tone(m.texture, tone))
         out.append((m, t))
@@ -142,11 +145,14 @@ def correspond_only(scans, args):
         targets = [m.replace(landmarks=None) for m in (scans[1:] if r is not None else scans)]
         truth = [m.landmarks for m in (scans[1:] if r is not None else scans)]
         t0 = time.perf_counter()
-        res = correspond.transfer_landmarks(rr, targets, **json.loads(args.kw))
+        if args.method == "register":
+            res = [correspond.register_landmarks(rr, m, **json.loads(args.kw)) for m in targets]
+        else:
+            res = correspond.transfer_landmarks(rr, targets, **json.loads(args.kw))
         secs = (time.perf_counter() - t0) / len(targets)
         E = np.stack([np.linalg.norm(x.landmarks - t, axis=1) for x, t in zip(res, truth)])
         rows[label] = (E, secs)
-    print(f"\nlandmark transfer alone, {len(scans)} scans, kw={args.kw}")
+    print(f"\nlandmark transfer alone ({args.method}), {len(scans)} scans, kw={args.kw}")
     print("| reference | landmark error mean / p95 (mm) | per-scan means | s per scan |")
     print("|---|---|---|---|")
     for label, (E, secs) in rows.items():
@@ -163,7 +169,9 @@ def main():
     ap.add_argument("--person", action="store_true", help="8 expressions of one person instead")
     ap.add_argument("--stage", choices=("build", "correspond"), default="build")
     ap.add_argument("--rows", default="all,one,none")
-    ap.add_argument("--kw", default="{}", help="JSON keyword arguments of transfer_landmarks (--stage correspond)")
+    ap.add_argument("--method", choices=("register", "fmaps"), default="register",
+                    help="--stage correspond: register_landmarks or transfer_landmarks (functional maps)")
+    ap.add_argument("--kw", default="{}", help="JSON keyword arguments of that function (--stage correspond)")
     ap.add_argument("--config", default="{}", help="JSON BuildConfig options, e.g. {\"flow.rounds\": 1}")
     ap.add_argument("--out", type=Path, default=None)
     ap.add_argument("-v", action="store_true", help="log the library's info messages")
@@ -186,16 +194,19 @@ def main():
     rows = [r.strip() for r in args.rows.split(",")]
     plan = {"all": ("all landmarked", set(range(n))), "one": ("one landmarked", {0}), "none": ("none", set())}
     if args.person:
-        plan = {"all": ("all landmarked", set(range(n))), "one": ("neutral landmarked", {0}),
-                "fm": ("neutral landmarked + feature_matches", {0}), "gmds": ("neutral landmarked, maps + GMDS", {0})}
-        rows = ["all", "one", "gmds", "fm"] if args.rows == "all,one,none" else rows
+        plan = {"all": ("all landmarked", set(range(n))), "one": ("neutral landmarked (registration)", {0}),
+                "maps": ("neutral landmarked, functional maps", {0}),
+                "fm": ("neutral landmarked, maps + feature_matches", {0}),
+                "gmds": ("neutral landmarked, maps + GMDS", {0})}
+        rows = ["all", "one", "maps", "gmds", "fm"] if args.rows == "all,one,none" else rows
     results = {}
     with tempfile.TemporaryDirectory() as tmp:
         root = args.out or Path(tmp)
         for r in rows:
             label, keep = plan[r]
-            c = (cfg.replace({"align.feature_matches": True}) if r == "fm"
-                 else cfg.replace({"correspond.mode": "gmds"}) if r == "gmds" else cfg)
+            c = (cfg.replace({"align.feature_matches": True, "correspond.mode": "pairwise"}) if r == "fm"
+                 else cfg.replace({"correspond.mode": "gmds"}) if r == "gmds"
+                 else cfg.replace({"correspond.mode": "pairwise"}) if r == "maps" else cfg)
             try:
                 results[label] = run_build(scans, truths, root / r, c, keep)
             except Exception as exc:  # a row that cannot be built is reported, not fatal

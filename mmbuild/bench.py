@@ -107,8 +107,9 @@ def _correspond_rows(rows, base, n_vertices, repeats):
     from mmbuild.correspond.fmaps.pairwise import descriptor_coefficients, pairwise_map
     from mmbuild.correspond.fmaps.pointmaps import p2p_from_fmap
     from mmbuild.correspond.fmaps.refine import zoomout
-    from mmbuild.correspond.transfer import spectrum, transfer_landmarks
+    from mmbuild.correspond.transfer import register_landmarks, spectrum, transfer_landmarks
     from mmbuild.datasets.synth.faces import make_database
+    from mmbuild.geometry.laplacian import eigenbasis
 
     faces = make_database(2, seed=5, n_vertices=n_vertices, pose="random", atlas="shuffled")
     meshes = [f.mesh for f in faces]
@@ -138,6 +139,10 @@ def _correspond_rows(rows, base, n_vertices, repeats):
          _median_time(lambda: groupwise_maps(evals, coefs, k=30, orthonormal=True), 1), base)
     _row(rows, "landmark transfer to one scan (maps + ZoomOut + landmarks)", n, "", _median_time(
         lambda: transfer_landmarks(meshes[0], [meshes[1].replace(landmarks=None)], spectra=specs), 1), base)
+    ref_basis = eigenbasis(meshes[0].vertices, meshes[0].faces, k=100)
+    _row(rows, "landmark transfer to one scan by registration (rigid search + registration)", n, "",
+         _median_time(lambda: register_landmarks(meshes[0], meshes[1].replace(landmarks=None), basis=ref_basis), 1),
+         base)
     try:
         from pyFM.functional import FunctionalMapping
         from pyFM.mesh import TriMesh

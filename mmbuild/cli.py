@@ -3,7 +3,7 @@
     mmbuild unwrap SCAN... -o OUT [--projection cylindrical|spherical] [--size 1024]
     mmbuild synth -o OUT [-n 5] [--vertices 30000]   # write built-in synthetic scans
     mmbuild build SCANS_DIR -o OUT [--config build.toml]
-    mmbuild correspond SCANS_DIR -o OUT              # functional-map landmarks
+    mmbuild correspond SCANS_DIR -o OUT              # landmarks for unlandmarked scans
     mmbuild fit MODEL_DIR SCAN... -o OUT              # fit a built model to new scans (robust ICP)
     mmbuild demo -o OUT                              # synthetic scans -> model
     mmbuild bench [--quick]                          # timing table of every stage
@@ -159,7 +159,7 @@ def _build_config(args):
              "template_spacing": "template.spacing", "n_components": "model.n_components",
              "variance_fraction": "model.variance_fraction", "template": "template.mesh",
              "feature_matches": "align.feature_matches", "units": "input.units",
-             "allow_outside_paths": "input.allow_outside_paths"}
+             "allow_outside_paths": "input.allow_outside_paths", "correspond": "correspond.mode"}
     for flag, key in flags.items():
         val = getattr(args, flag, None)
         if val is not None:
@@ -205,8 +205,8 @@ def _cmd_build(args) -> int:
 
 
 def _cmd_correspond(args) -> int:
-    """Functional maps from the first landmarked scan to every scan without landmarks."""
-    from mmbuild.correspond.transfer import transfer_to_each
+    """Landmarks from the first landmarked scan (or the shipped reference) to every scan without."""
+    from mmbuild.correspond.transfer import SHIPPED_REFERENCE_NAME, shipped_reference, transfer_to_each
     from mmbuild.errors import SCAN_FAULTS
     from mmbuild.io import save_landmarks, save_npy
     from mmbuild.io.checks import check_scan
@@ -235,27 +235,34 @@ def _cmd_correspond(args) -> int:
             break
         except SCAN_FAULTS as exc:
             skip(src, exc)
-    if ref is None:
-        write_failed(out, failed)
-        raise InputError(args.scans_dir, "no scan in it has usable landmarks (one landmarked reference is needed)")
-    todo = [s for s in scans if s.path in marked and s is not ref_src and (args.all or not marked[s.path])]
     method = args.method
-    if method == "gmds" and args.groupwise:
-        raise InputError("--method", "gmds refines pairwise maps: drop --groupwise")
+    if method != "fmaps" and (args.groupwise or args.orthonormal):
+        raise InputError("--method", f"{method} works scan by scan: --groupwise / --orthonormal need --method fmaps")
+    if ref is None:
+        if any(marked.values()):
+            write_failed(out, failed)
+            raise InputError(args.scans_dir, "no landmarked scan in it is usable (one landmarked reference is needed)")
+        ref = shipped_reference()
+        log.info("no scan has landmarks: landmarks from the shipped reference %s", SHIPPED_REFERENCE_NAME)
+    ref_label = ref_src.path.name if ref_src is not None else f"the shipped reference {SHIPPED_REFERENCE_NAME}"
+    todo = [s for s in scans if s.path in marked and s is not ref_src and (args.all or not marked[s.path])]
     done = transfer_to_each(ref, todo, lambda src: check_scan(load_source(src, landmarks=False), n_landmarks=None,
                                                               units=None)[0],
-                            k=args.k, mode="groupwise" if args.groupwise else "pairwise",
+                            k=args.k, mode="register" if method == "register" else
+                            "groupwise" if args.groupwise else "pairwise",
                             orthonormal=args.orthonormal, refine=args.refine, gmds=method == "gmds",
                             cache_dir=out / "eigenbasis", progress=progress(not args.quiet), on_fault=skip)
-    mode = ("pairwise functional maps + GMDS" if method == "gmds"
+    mode = ("pairwise functional maps + GMDS" if method == "gmds" else "registration" if method == "register"
             else f"{'groupwise' if args.groupwise else 'pairwise'} functional maps")
     for src, r in done:
         save_landmarks(out / f"{src.name}.ljson", r.landmarks)
-        save_npy(out / f"{src.name}.fmap.npy", r.C_rs)
+        if r.C_rs is not None:
+            save_npy(out / f"{src.name}.fmap.npy", r.C_rs)
         save_npy(out / f"{src.name}.p2p.npy", r.p2p_rs)
     write_failed(out, failed)
-    print(f"{mode} from {ref_src.path.name} to {len(done)} scan(s): landmarks (.ljson), "
-          f"maps C_rs (.fmap.npy) and point maps p2p_rs (.p2p.npy) in {out}" +
+    maps = "" if method == "register" else "maps C_rs (.fmap.npy) and "
+    print(f"{mode} from {ref_label} to {len(done)} scan(s): landmarks (.ljson), "
+          f"{maps}point maps p2p_rs (.p2p.npy) in {out}" +
           (f"; {len(failed)} failed (see {out / 'failed.json'})" if failed else ""))
     return 0 if done or not todo else 1
 
@@ -555,9 +562,13 @@ def build_parser() -> argparse.ArgumentParser:
                     help="template grid step in UV pixels (default: 4)")
     bd.add_argument("--template", type=str, default=None,
                     help="template mesh (with landmarks) whose topology the model takes")
+    bd.add_argument("--correspond", choices=("register", "pairwise", "groupwise", "gmds", "off"), default=None,
+                    help="how scans without landmarks get them (default: register; pairwise / groupwise: "
+                         "functional maps; gmds: maps + GMDS)")
     bd.add_argument("--feature-matches", dest="feature_matches", action="store_true", default=None,
                     help="SIFT feature matches with the landmarked reference as extra TPS control points "
-                         "for scans landmarked by functional maps (several scans of one person)")
+                         "for scans landmarked by functional maps (with --correspond pairwise / groupwise / gmds; "
+                         "several scans of one person)")
     bd.add_argument("--n-components", dest="n_components", type=_positive_int(1, 100000), default=None,
                     help="number of PCA components (default: by --variance-fraction)")
     bd.add_argument("--variance-fraction", dest="variance_fraction", type=_number(1e-6, 1), default=None,
@@ -574,14 +585,15 @@ def build_parser() -> argparse.ArgumentParser:
                     help="run on an existing Dask cluster (its workers must see the scans and OUT)")
     bd.set_defaults(func=_cmd_build)
 
-    co = command("correspond", "functional-map landmarks for scans without landmarks")
-    co.add_argument("scans_dir", type=Path, help="folder of scans, at least one with landmarks")
+    co = command("correspond", "landmarks for scans without landmarks (registration or functional maps)")
+    co.add_argument("scans_dir", type=Path, help="folder of scans (none landmarked: the shipped reference is used)")
     co.add_argument("-o", "--output", type=Path, required=True, help="output folder")
     g = co.add_mutually_exclusive_group()
-    g.add_argument("--pairwise", action="store_true", help="each scan against the reference (the default)")
-    g.add_argument("--groupwise", action="store_true", help="cycle-consistent maps over all scans")
-    co.add_argument("--method", choices=("fmaps", "gmds"), default="fmaps",
-                    help="gmds: refine each pairwise map by GMDS (minimum geodesic distortion; scans of one person)")
+    g.add_argument("--pairwise", action="store_true", help="with --method fmaps: each scan against the reference")
+    g.add_argument("--groupwise", action="store_true", help="with --method fmaps: cycle-consistent maps over all scans")
+    co.add_argument("--method", choices=("register", "fmaps", "gmds"), default="register",
+                    help="register (default): landmark-free rigid search + non-rigid registration of the reference; "
+                         "fmaps: functional maps; gmds: pairwise maps refined by GMDS (scans of one person)")
     co.add_argument("--orthonormal", action="store_true", help="orthonormal groupwise maps")
     co.add_argument("--refine", action=argparse.BooleanOptionalAction, default=True, help="ZoomOut refinement")
     co.add_argument("--k", type=_positive_int(4, 500), default=30, help="functional map size")

@@ -12,7 +12,8 @@ def test_quick_bench_prints_every_stage():
     stages = [r.split("|")[1].strip() for r in rows]
     for needle in ("rasterise + read back", "whole unwrap of one scan", "flow per scan per round",
                    "LB basis k=60 + all candidate functions", "pairwise map 30x30", "point-to-point",
-                   "groupwise maps over 10 scans", "landmark transfer to one scan"):
+                   "groupwise maps over 10 scans", "landmark transfer to one scan",
+                   "landmark transfer to one scan by registration"):
         assert any(needle in s for s in stages), f"no row for {needle!r}"
     for r in rows:
         # the cells are numbers; their size depends on the machine's load and is never asserted

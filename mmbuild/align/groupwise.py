@@ -31,7 +31,7 @@ from mmbuild.align.warps import identity_map, warp_image, warp_mask
 from mmbuild.engine import LocalEngine
 from mmbuild.uv.layout import UVLayout, project
 
-__all__ = ["landmark_pixels", "map_points", "reference_landmarks", "tps_map", "feature_control_points",
+__all__ = ["pairwise_texture_agreement", "same_skin_groups", "landmark_pixels", "map_points", "reference_landmarks", "tps_map", "feature_control_points",
            "flow_feature", "FlowRound",
            "anchor_map", "groupwise_flow", "warp_with_map", "LandmarkNoise", "pixels_per_mm",
            "estimate_landmark_noise", "consensus_landmarks", "AlignResult", "TPSFailure", "align_scans", "texture_agreement", "local_residual"]
@@ -637,7 +637,9 @@ def align_scans(scan_pixels: np.ndarray, ref_pixels: np.ndarray, size, load: Cal
                 tps_stride: int = 8, extra: dict | None = None, flow: bool = True, flow_rounds: int = 3,
                 flow_scale: float = 1.0, flow_kwargs: dict | None = None, anchor: bool = True,
                 target_scans=None, target_rounds: int | None = None, flow_gate: Callable[[], bool] | None = None,
-                local_radius: float | None = None, progress: Callable | None = None, engine=None) -> AlignResult:
+                same_skin: Callable[[], list] | None = None, same_skin_rounds: int | None = None,
+                local_radius: float | None = None,
+                progress: Callable | None = None, engine=None) -> AlignResult:
     """Every scan's map onto the reference: landmark TPS, groupwise flow, landmark re-estimation.
 
     Pass after pass: a TPS through each scan's current landmarks (smoothing by
@@ -675,6 +677,13 @@ def align_scans(scan_pixels: np.ndarray, ref_pixels: np.ndarray, size, load: Cal
     flow_gate : callable, optional
         Called once after the first TPS pass (the maps are in the store); False skips the
         flow (e.g. :func:`texture_agreement` finds that the scans are of different people).
+    same_skin : callable, optional
+        Where ``flow_gate`` skips the flow: called then (the TPS maps in the store), it returns
+        groups of scan indices that share a skin (one person's scans:
+        :func:`pairwise_texture_agreement`, :func:`same_skin_groups`), and the flow runs
+        within each group, anchored as above, onto the group's own mean.
+    same_skin_rounds : int, optional
+        Flow rounds within those groups (default ``flow_rounds``).
     local_radius : float, optional
         With a smoothing TPS: add back ``noise.anchor_strength`` of each landmark's residual
         through :func:`local_residual` of this radius (px), so landmarks as clean as the
@@ -718,6 +727,9 @@ def align_scans(scan_pixels: np.ndarray, ref_pixels: np.ndarray, size, load: Cal
         if p == 0 and flow_gate is not None and not flow_gate():
             log.info("flow skipped: the scans' skin detail does not agree (different people)")
             use_flow = False
+            for g in (same_skin() if same_skin is not None else []):
+                history += _flow_within(g, load, get_map, put_map, cur, trusted, ref_pixels, noise, anchor,
+                                        same_skin_rounds or flow_rounds, flow_scale, flow_kwargs, eng)
             break
         anchors = None
         if anchor and trusted.any():
@@ -734,6 +746,36 @@ def align_scans(scan_pixels: np.ndarray, ref_pixels: np.ndarray, size, load: Cal
             if trusted.any() and noise.sigma_px > 0:
                 noise = _fused_noise(noise, flow_px)
     return AlignResult(history, cur, first, use_flow)
+
+
+def _flow_within(group, load, get_map, put_map, cur, trusted, ref_pixels, noise, anchor, rounds, scale,
+                 flow_kwargs, engine) -> list:
+    """:func:`groupwise_flow` among the scans ``group`` only (one person's scans), onto their mean.
+
+    (Onto the member whose landmarks lie closest to the reference layout instead, the least
+    expressive: ICT-FaceKit across people, 10 x 2 expressions, 1.259 -> 1.287 mm and 1.238 ->
+    1.264 mm on a second sample; the noisy 4 x 2 set 1.14 -> 1.12 and 1.40 -> 1.41 mm.)
+    """
+    g = [int(i) for i in group]
+    log.info("flow within %d scans that share a skin (%s)", len(g), ", ".join(map(str, g)))
+    anchors = (ref_pixels, cur[g], trusted[g], noise.anchor_strength) if anchor and trusted[g].any() else None
+    return groupwise_flow(len(g), _Sub(load, g), _Sub(get_map, g), _SubPut(put_map, g), rounds=rounds,
+                          scale=scale, flow_kwargs=flow_kwargs, anchors=anchors, engine=engine)
+
+
+class _Sub:
+    """``f`` on a subset of the scans (picklable, for engines that ship tasks)."""
+
+    def __init__(self, f, index):
+        self.f, self.index = f, list(index)
+
+    def __call__(self, k):
+        return self.f(self.index[k])
+
+
+class _SubPut(_Sub):
+    def __call__(self, k, m):
+        return self.f(self.index[k], m)
 
 
 def _tps_scan(put_map, cur, trusted, ref_pixels, size, noise, tps_regularisation, tps_stride, extra, local_radius,
@@ -755,6 +797,94 @@ def _detail(lum: np.ndarray, valid: np.ndarray, sigma: float) -> np.ndarray:
     fine = _masked_blur(lum, valid, sigma)
     coarse = _masked_blur(lum, valid, 4.0 * sigma)
     return np.where(valid, fine - coarse, 0.0).astype(np.float32)
+
+
+def _warped_details(n_scans: int, load, get_map, sigma: float, stride: int = 1):
+    """Every scan's luminance detail (:func:`_detail`) warped by its map, and where it is valid
+    (every ``stride``-th reference pixel)."""
+    details, masks = [], []
+    for i in range(n_scans):
+        tex, mask = load(i)
+        t = tex[:, :, :3]
+        lum = (t[:, :, 0] * 0.299 + t[:, :, 1] * 0.587 + t[:, :, 2] * 0.114) if t.shape[2] == 3 else t[:, :, 0]
+        w, wm = warp_with_map(lum.astype(np.float32), mask, get_map(i))
+        details.append(_detail(np.nan_to_num(w), wm, sigma)[::stride, ::stride])
+        masks.append(wm[::stride, ::stride])
+    return details, masks
+
+
+def pairwise_texture_agreement(n_scans: int, load: Callable[[int], tuple], get_map: Callable[[int], np.ndarray], *,
+                               sigma: float = 1.0, stride: int = 2, exclude: np.ndarray | None = None,
+                               min_pixels: int = 2000, max_values: int = 20_000_000) -> np.ndarray:
+    """Skin-detail agreement of every pair of scans once aligned (are they one person?).
+
+    As :func:`texture_agreement`, but scan against scan: the normalised correlation of the two
+    scans' band-pass luminance detail over the reference pixels both cover. Between two scans
+    of one person (other expressions, other remeshing) it is clearly positive even where their
+    maps are still a few pixels apart, between different people about 0.
+
+    Parameters
+    ----------
+    n_scans : int
+    load : callable ``i -> (texture (Hs, Ws, C) float32, mask (Hs, Ws) bool)``
+    get_map : callable ``i -> (H, W, 2) float32``
+    sigma : float
+        Detail scale (px): the difference of Gaussians at ``sigma`` and ``4 sigma``.
+    stride : int
+        Every ``stride``-th reference pixel is compared (at least; see ``max_values``).
+    exclude : (H, W) bool, optional
+        Reference pixels left out (structure every person shares: brows, lash lines, lips).
+    min_pixels : int
+        Pairs sharing fewer compared pixels get NaN.
+    max_values : int
+        Bound on scans x compared pixels (memory: a few float32 arrays of this size): the
+        stride grows with the number of scans.
+
+    Returns
+    -------
+    (N, N) float64
+        Symmetric; the diagonal is 1.
+    """
+    h, w = np.asarray(get_map(0)).shape[:2]
+    stride = max(int(stride), int(np.ceil(np.sqrt(n_scans * h * w / max(int(max_values), 1)))))
+    details, masks = _warped_details(n_scans, load, get_map, sigma, stride)
+    keep = np.ones_like(masks[0]) if exclude is None else ~np.asarray(exclude, bool)[::stride, ::stride]
+    M = np.stack([m & keep for m in masks]).reshape(n_scans, -1).astype(np.float32)
+    D = np.stack(details).reshape(n_scans, -1).astype(np.float32) * M
+    D2 = D * D
+    num = (D @ D.T).astype(np.float64)
+    den = np.sqrt((D2 @ M.T).astype(np.float64) * (M @ D2.T))
+    shared = (M @ M.T).astype(np.float64)
+    out = np.where((den > 0) & (shared >= min_pixels), num / np.where(den > 0, den, 1.0), np.nan)
+    np.fill_diagonal(out, 1.0)
+    return out
+
+
+def same_skin_groups(agreement: np.ndarray, threshold: float) -> list:
+    """Groups of scans of one person: the connected components of the pairs whose skin-detail
+    agreement (:func:`pairwise_texture_agreement`) reaches ``threshold``; only groups of two or
+    more, each sorted.
+
+    Parameters
+    ----------
+    agreement : (N, N) float64
+    threshold : float
+
+    Returns
+    -------
+    list of list of int
+    """
+    import scipy.sparse as sp
+    from scipy.sparse.csgraph import connected_components
+
+    A = np.asarray(agreement, dtype=np.float64)
+    if A.ndim != 2 or A.shape[0] != A.shape[1]:
+        raise ValueError(f"agreement must be square (N, N), got {A.shape}")
+    link = np.nan_to_num(A, nan=-1.0) >= threshold
+    np.fill_diagonal(link, False)
+    _, label = connected_components(sp.csr_matrix(link | link.T), directed=False)
+    groups = [sorted(np.flatnonzero(label == c).tolist()) for c in np.unique(label)]
+    return [g for g in groups if len(g) >= 2]
 
 
 def texture_agreement(n_scans: int, load: Callable[[int], tuple], get_map: Callable[[int], np.ndarray], *,
@@ -785,14 +915,7 @@ def texture_agreement(n_scans: int, load: Callable[[int], tuple], get_map: Calla
     (N,) float64
         Correlations in [-1, 1] (NaN for a scan with too little common area).
     """
-    details, masks = [], []
-    for i in range(n_scans):
-        tex, mask = load(i)
-        t = tex[:, :, :3]
-        lum = (t[:, :, 0] * 0.299 + t[:, :, 1] * 0.587 + t[:, :, 2] * 0.114) if t.shape[2] == 3 else t[:, :, 0]
-        w, wm = warp_with_map(lum.astype(np.float32), mask, get_map(i))
-        details.append(_detail(np.nan_to_num(w), wm, sigma))
-        masks.append(wm)
+    details, masks = _warped_details(n_scans, load, get_map, sigma)
     common = np.logical_and.reduce(masks)
     if erode:
         common = cv2.erode(common.astype(np.uint8), np.ones((2 * erode + 1, 2 * erode + 1), np.uint8)) > 0

@@ -118,16 +118,19 @@ class CorrespondOptions(_Section):
 
     Attributes
     ----------
-    mode : {"pairwise", "groupwise", "gmds", "off"}
-        Scans without landmarks get the first landmarked scan's landmarks through functional
-        maps (:func:`mmbuild.correspond.transfer.transfer_landmarks`); with no landmarked scan,
-        from the reference face shipped with the package
-        (:func:`mmbuild.correspond.transfer.shipped_reference`). ``"gmds"``: pairwise maps
+    mode : {"register", "pairwise", "groupwise", "gmds", "off"}
+        Scans without landmarks get the first landmarked scan's landmarks; with no landmarked
+        scan, the landmarks of the reference face shipped with the package
+        (:func:`mmbuild.correspond.transfer.shipped_reference`). ``"register"``: the reference
+        is placed on each scan by a landmark-free rigid search and registered onto it
+        (:func:`mmbuild.correspond.transfer.register_landmarks`); ``"pairwise"`` /
+        ``"groupwise"``: through functional maps
+        (:func:`mmbuild.correspond.transfer.transfer_landmarks`). ``"gmds"``: pairwise maps
         refined by GMDS, the minimum-distortion embedding of "Face2Face"
         (:func:`mmbuild.correspond.transfer.gmds_refined`; meant for scans of one person).
         ``"off"``: they fail instead.
     k : int
-        Functional map size.
+        Functional map size (the map modes).
     orthonormal : bool
         Orthonormal groupwise maps.
     refine : bool
@@ -138,7 +141,7 @@ class CorrespondOptions(_Section):
     """
 
     _name = "correspond"
-    mode: str = _opt("pairwise", "choice", ("pairwise", "groupwise", "gmds", "off"))
+    mode: str = _opt("register", "choice", ("register", "pairwise", "groupwise", "gmds", "off"))
     k: int = _opt(30, "int", 4, 500)
     orthonormal: bool = _opt(False, "bool")
     refine: bool = _opt(True, "bool")
@@ -182,7 +185,8 @@ class AlignOptions(_Section):
         For scans whose landmarks came from functional maps: filtered SIFT matches in UV with
         the landmarked reference scan join the landmarks as TPS control points
         (:func:`mmbuild.align.groupwise.feature_control_points`); made for several scans of
-        one person.
+        one person. Needs the functional maps of ``correspond.mode`` ``"pairwise"``,
+        ``"groupwise"`` or ``"gmds"``.
     landmark_noise : {"auto", "off"}
         ``"auto"``: the landmark noise is estimated over the group
         (:func:`mmbuild.align.groupwise.estimate_landmark_noise`); the TPS smooths by it and
@@ -246,6 +250,14 @@ class FlowOptions(_Section):
         person, :func:`mmbuild.align.groupwise.texture_agreement`).
     skin_threshold : float
         Median skin-detail correlation from which the flow runs.
+    same_skin : bool
+        Where the skin check stops the flow (different people), still flow within each group
+        of scans whose skin agrees pairwise (one person's expressions:
+        :func:`mmbuild.align.groupwise.pairwise_texture_agreement`), onto the group's mean.
+    same_skin_threshold : float
+        Pairwise skin-detail correlation that makes two scans one person's.
+    same_skin_rounds : int
+        Flow rounds within such a group.
     """
 
     _name = "flow"
@@ -262,6 +274,9 @@ class FlowOptions(_Section):
     target_rounds: int = _opt(1, "int", 0, 20)
     skin_check: bool = _opt(True, "bool")
     skin_threshold: float = _opt(0.25, "float", -1.0, 1.0)
+    same_skin: bool = _opt(True, "bool")
+    same_skin_threshold: float = _opt(0.15, "float", -1.0, 1.0)
+    same_skin_rounds: int = _opt(2, "int", 1, 20)
 
 
 @dataclass(frozen=True)

@@ -23,7 +23,8 @@ from typing import Callable
 import numpy as np
 
 from mmbuild.align.groupwise import (TPSFailure, align_scans, estimate_landmark_noise, flow_feature, landmark_pixels,
-                                     pixels_per_mm, reference_landmarks, texture_agreement)
+                                     pairwise_texture_agreement, pixels_per_mm, reference_landmarks, same_skin_groups,
+                                     texture_agreement)
 from mmbuild.align.warps import warp_image, warp_mask
 from mmbuild.build.cache import BuildLayout, hash_json, source_key
 from mmbuild.build.config import CACHE_VERSION, BuildConfig
@@ -238,7 +239,7 @@ def correspond_stage(ctx: StageContext, scans: list[Scan]) -> tuple[dict, set]:
                       "the %d scan(s) without landmarks are skipped", len(need))
             return {}, bad
         ref_mesh = shipped_reference()
-        log.info("no scan has landmarks: functional maps from the shipped reference %s (%s, %d vertices)",
+        log.info("no scan has landmarks: landmarks from the shipped reference %s (%s, %d vertices)",
                  SHIPPED_REFERENCE_NAME, ref_mesh.source, ref_mesh.n_vertices)
     ref_name = ref.name if ref is not None else SHIPPED_REFERENCE_NAME
     c = cfg.correspond
@@ -273,11 +274,14 @@ def correspond_stage(ctx: StageContext, scans: list[Scan]) -> tuple[dict, set]:
         f = paths.transferred_landmarks(s.name)
         f.parent.mkdir(parents=True, exist_ok=True)
         save_npy(f, tr.landmarks)
-        save_npy(paths.transfer_map(s.name), tr.C_rs)
+        if tr.C_rs is not None:
+            save_npy(paths.transfer_map(s.name), tr.C_rs)
+        else:
+            paths.transfer_map(s.name).unlink(missing_ok=True)
         save_text(paths.transfer_key(s.name), key)
         result[s.name] = tr.landmarks
-    log.info("%s landmarks for %d scan(s) from reference %s",
-             "functional-map + GMDS" if c.mode == "gmds" else "functional-map", len(done), ref_name)
+    how = {"gmds": "functional-map + GMDS", "register": "registered"}.get(c.mode, "functional-map")
+    log.info("%s landmarks for %d scan(s) from reference %s", how, len(done), ref_name)
     return result, bad
 
 
@@ -453,7 +457,11 @@ def _align_group(ctx: StageContext, group, trusted, lm_px, ref_lm, key: str, ima
     n = len(group)
     extra = {}
     if cfg.align.feature_matches and trusted.any() and not trusted.all():
-        extra = _feature_control_points(ctx, group, trusted, lm_px, ref_lm, transferred)
+        if cfg.correspond.mode in ("pairwise", "groupwise", "gmds"):
+            extra = _feature_control_points(ctx, group, trusted, lm_px, ref_lm, transferred)
+        else:
+            log.warning("align.feature_matches needs functional maps (correspond.mode = \"pairwise\", "
+                        "\"groupwise\" or \"gmds\"), not %r: landmarks only", cfg.correspond.mode)
     work = {j: paths.work_map(names[j]) for j in range(n)}
     # each round of the flow reads every scan twice: its flow image is made from the UV
     # images (four EXR files) once and kept beside them until the alignment is done
@@ -484,20 +492,32 @@ def _align_group(ctx: StageContext, group, trusted, lm_px, ref_lm, key: str, ima
         log.info("landmark noise %.2f mm per axis: TPS smoothing %.3g px², anchor strength %.2f",
                  noise.sigma_px / ppm, noise.tps_regularisation, noise.anchor_strength)
 
-    def skin_gate():
+    def near_landmarks():
         from scipy.spatial import cKDTree
 
-        # skin detail of one person agrees, of different people not (about 0); brows,
-        # lash lines and lips near the landmarks are shared by everyone and left out
+        # brows, lash lines and lips near the landmarks are shared by everyone and left out
         yy, xx = np.mgrid[: size[0], : size[1]]
         near = cKDTree(ref_lm).query(np.stack([xx.ravel(), yy.ravel()], 1), distance_upper_bound=8.0 * ppm)[0]
+        return np.isfinite(near).reshape(size)
+
+    def skin_gate():
+        # skin detail of one person agrees, of different people not (about 0)
         sel = np.unique(np.linspace(0, n - 1, min(n, 12)).round().astype(int))  # bounded memory
         agree = texture_agreement(len(sel), lambda k: (images(names[sel[k]]).texture, images(names[sel[k]]).mask),
                                   lambda k: np.load(work[sel[k]], allow_pickle=False), sigma=0.5 * ppm,
-                                  exclude=np.isfinite(near).reshape(size))
+                                  exclude=near_landmarks())
         med = float(np.nanmedian(agree)) if np.isfinite(agree).any() else 0.0
         log.info("skin-detail agreement between the scans %.2f (flow from %.2f)", med, fl.skin_threshold)
         return med >= fl.skin_threshold
+
+    def same_skin():
+        agree = pairwise_texture_agreement(n, lambda j: _texture_and_mask(paths, names[j]),
+                                           lambda j: np.load(work[j], allow_pickle=False), sigma=0.5 * ppm,
+                                           exclude=near_landmarks())
+        groups = same_skin_groups(agree, fl.same_skin_threshold)
+        log.info("%d group(s) of scans share a skin (pairwise skin-detail agreement >= %.2f): %s", len(groups),
+                 fl.same_skin_threshold, "; ".join(", ".join(names[j] for j in g) for g in groups) or "none")
+        return groups
 
     gate = skin_gate if fl.skin_check and "texture" in fl.channels and n >= 2 else None
     try:
@@ -508,6 +528,8 @@ def _align_group(ctx: StageContext, group, trusted, lm_px, ref_lm, key: str, ima
                            flow=fl.enabled, flow_rounds=fl.rounds, flow_scale=fl.scale,
                            flow_kwargs=flow_kwargs, anchor=fl.anchor, target_scans=target,
                            target_rounds=fl.target_rounds, flow_gate=gate,
+                           same_skin=same_skin if gate is not None and fl.same_skin else None,
+                           same_skin_rounds=fl.same_skin_rounds,
                            local_radius=al.local_radius * ppm if al.local_radius > 0 else None,
                            engine=ctx.engine)
     except TPSFailure as exc:
@@ -522,6 +544,11 @@ def _align_group(ctx: StageContext, group, trusted, lm_px, ref_lm, key: str, ima
                 old.unlink()
         os.replace(work[j], paths.alignment_map(names[j], key))
     return ares.history, ares.flowed
+
+
+def _texture_and_mask(paths: BuildLayout, name: str):
+    p = load_uv_parts(paths.uv_images(name), ("texture", "mask"))
+    return p["texture"], p["mask"]
 
 
 def _feature_control_points(ctx: StageContext, group, trusted, lm_px, ref_lm, transferred) -> dict:

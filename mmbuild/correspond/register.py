@@ -25,10 +25,10 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from mmbuild.errors import InputError
-from mmbuild.geometry.procrustes import procrustes
+from mmbuild.geometry.procrustes import Similarity, procrustes
 from mmbuild.mesh import TexturedMesh, closest_points, vertex_normals
 
-__all__ = ["Decimation", "decimate", "Registration", "register_to_scan"]
+__all__ = ["Decimation", "decimate", "RigidPlacement", "rigid_placement", "Registration", "register_to_scan"]
 
 log = logging.getLogger(__name__)
 
@@ -102,6 +102,185 @@ def decimate(mesh: TexturedMesh, n_target: int) -> Decimation:
              / cnt[:, None])[keep].astype(np.float32)
     copy = TexturedMesh(vertices=P[keep], faces=F, vertex_colors=C, name=mesh.name, source=mesh.source)
     return Decimation(mesh=copy, labels=new[lab])
+
+
+@dataclass(frozen=True, eq=False)
+class RigidPlacement:
+    """Where a landmark-free search puts the reference on a scan.
+
+    Attributes
+    ----------
+    transform : Similarity
+        Reference frame -> scan frame (``transform.apply(ref_vertices)``).
+    score : float
+        Mean of ``min(d, cap)`` over area-uniform reference samples, ``d`` the distance to the
+        nearest scan point (``cap`` where the normals disagree), mm: lower is better.
+    overlap : float
+        Fraction of those samples within 3 mm of the scan with agreeing normals.
+    hypotheses : int
+        Starts tried (orientations x positions).
+    """
+
+    transform: Similarity
+    score: float
+    overlap: float
+    hypotheses: int
+
+
+def _cube_rotations() -> list:
+    # the 24 proper rotations that map the coordinate axes onto signed coordinate axes
+    out = []
+    for perm in ((0, 1, 2), (0, 2, 1), (1, 0, 2), (1, 2, 0), (2, 0, 1), (2, 1, 0)):
+        for signs in np.ndindex(2, 2, 2):
+            R = np.zeros((3, 3))
+            R[np.arange(3), perm] = 1.0 - 2.0 * np.array(signs)
+            if np.linalg.det(R) > 0:
+                out.append(R)
+    return out
+
+
+def _area_samples(v: np.ndarray, f: np.ndarray, n: int, rng) -> np.ndarray:
+    """``n`` vertex indices drawn with probability proportional to their area (so a dense and a
+    sparse remeshing of one surface give the same sample distribution)."""
+    a = 0.5 * np.linalg.norm(np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]]), axis=1)
+    w = np.bincount(f.ravel(), weights=np.repeat(a, 3), minlength=len(v))
+    if not w.sum() > 0:
+        w = np.ones(len(v))
+    return rng.choice(len(v), size=min(int(n), int((w > 0).sum())), replace=False, p=w / w.sum())
+
+
+def rigid_placement(ref_vertices: np.ndarray, ref_faces: np.ndarray, scan_vertices: np.ndarray,
+                    scan_faces: np.ndarray, *, samples: int = 1500, scale_range=(0.8, 1.25), cap: float = 10.0,
+                    keep: int = 6, seed: int = 0) -> RigidPlacement:
+    """Place the reference face on a scan without landmarks or any correspondence.
+
+    A trimmed ICP (closest points with normal agreement, pairs beyond 2.5x the median
+    distance dropped) is started from 28 orientations — the 24 rotations of the cube group
+    and the 4 proper alignments of the two point clouds' principal axes — at 5 positions
+    each (the centroids matched, or the reference moved half the scan's standard deviation
+    along either of its two main axes). The ``keep`` best after a coarse point-to-point
+    pass on a quarter of the samples are refined (point-to-point, then point-to-plane with
+    the scale), and the one whose reference surface lies closest to the scan wins. The scan
+    may be in any orientation and carry more (head, neck, shoulders) or less (a cropped
+    forehead) than the reference; both are in millimetres, so the scale is searched only
+    within ``scale_range``.
+
+    Parameters
+    ----------
+    ref_vertices : (n_r, 3) float64
+    ref_faces : (m_r, 3) int64
+        Counter-clockwise seen from outside, like the scan's.
+    scan_vertices : (n_s, 3) float64
+    scan_faces : (m_s, 3) int64
+    samples : int
+        Area-uniform reference samples in the refinement (a quarter of them in the coarse pass).
+    scale_range : (float, float)
+        Bounds of the scale (reference to scan).
+    cap : float
+        Distance (mm) beyond which a sample counts as missing in the score.
+    keep : int
+        Hypotheses refined after the coarse pass.
+    seed : int
+
+    Returns
+    -------
+    RigidPlacement
+    """
+    X = np.asarray(ref_vertices, dtype=np.float64)
+    V = np.asarray(scan_vertices, dtype=np.float64)
+    fX, fV = np.asarray(ref_faces, dtype=np.int64), np.asarray(scan_faces, dtype=np.int64)
+    for name, a in (("ref_vertices", X), ("scan_vertices", V)):
+        if a.ndim != 2 or a.shape[1] != 3 or len(a) < 10:
+            raise InputError(name, f"must have shape (n >= 10, 3), got {a.shape}")
+    lo, hi = float(scale_range[0]), float(scale_range[1])
+    if not 0 < lo <= 1.0 <= hi:
+        raise InputError("scale_range", f"must satisfy 0 < low <= 1 <= high, got {scale_range}")
+    rng = np.random.default_rng(seed)
+    nX, nV = vertex_normals(X, fX), vertex_normals(V, fV)
+    # scan targets: 20000 area-uniform vertices, the first 4000 of them for the coarse pass
+    T = _area_samples(V, fV, 20000, rng)
+    scan_fine, scan_coarse = (T, cKDTree(V[T])), (T[:4000], cKDTree(V[T[:4000]]))
+    fine = _area_samples(X, fX, samples, rng)
+    coarse = fine[: max(len(fine) // 4, 50)]
+
+    def closest(R, s, t, S, target):
+        T, tree = target
+        Y = s * X[S] @ R.T + t
+        d, j = tree.query(Y, distance_upper_bound=4.0 * cap)
+        hit = np.isfinite(d)
+        j = T[np.where(hit, j, 0)]
+        agree = hit & ((nX[S] @ R.T * nV[j]).sum(1) > 0.3)
+        return Y, d, j, agree
+
+    def icp(R, s, t, S, target, iterations, with_scale):
+        for _ in range(iterations):
+            Y, d, j, agree = closest(R, s, t, S, target)
+            ok = agree & (d < max(2.5 * np.median(d[agree]) if agree.any() else cap, 2.0))
+            if ok.sum() < 10:
+                break
+            R, s, t = procrustes(X[S[ok]], V[j[ok]], scale=with_scale)
+            if not lo <= s <= hi:
+                s_c = float(np.clip(s, lo, hi))
+                t = V[j[ok]].mean(0) - s_c * (X[S[ok]].mean(0) @ R.T)
+                s = s_c
+        return R, float(s), t
+
+    def plane_icp(R, s, t, S, target, iterations):
+        # point-to-plane steps on the scan's tangent planes (rotation, translation and scale
+        # linearised): they slide along smooth surfaces in a few steps where point-to-point
+        # steps creep
+        for _ in range(iterations):
+            Y, d, j, agree = closest(R, s, t, S, target)
+            ok = agree & (d < max(2.5 * np.median(d[agree]) if agree.any() else cap, 2.0))
+            if ok.sum() < 10:
+                break
+            p, q, nq = Y[ok], V[j[ok]], nV[j[ok]]
+            c = p.mean(axis=0)
+            A = np.column_stack([np.cross(p - c, nq), nq, ((p - c) * nq).sum(1)])
+            b = ((q - p) * nq).sum(1)
+            H = A.T @ A
+            x = np.linalg.solve(H + 1e-9 * np.trace(H) * np.eye(7), A.T @ b)
+            w_, tau, sig = x[:3], x[3:6], float(np.clip(x[6], -0.05, 0.05))
+            th = np.linalg.norm(w_)
+            K = np.array([[0, -w_[2], w_[1]], [w_[2], 0, -w_[0]], [-w_[1], w_[0], 0]]) / (th or 1.0)
+            dR = np.eye(3) + np.sin(th) * K + (1 - np.cos(th)) * K @ K
+            f = float(np.clip(s * (1.0 + sig), lo, hi)) / s
+            R, s, t = dR @ R, s * f, f * (dR @ (t - c)) + c + tau
+            if th < 1e-5 and np.linalg.norm(tau) < 1e-3 and abs(f - 1.0) < 1e-6:
+                break
+        return R, float(s), t
+
+    def score(R, s, t, S, target):
+        _, d, _, agree = closest(R, s, t, S, target)
+        d = np.where(agree, np.minimum(d, cap), cap)
+        return float(d.mean()), float(np.mean(d < 3.0))
+
+    # starting orientations: the cube group, and principal axes matched (4 proper sign
+    # choices); starting positions: the centroids matched, and the reference's centroid moved
+    # half a standard deviation of the scan along its two main axes (a face on a larger head)
+    cX, cV = X[fine].mean(0), V[T].mean(0)
+    starts = _cube_rotations()
+    _, _, Ux = np.linalg.svd(X[fine] - cX, full_matrices=False)
+    _, sv, Uv = np.linalg.svd(V[T] - cV, full_matrices=False)
+    for sx, sy in ((1, 1), (1, -1), (-1, 1), (-1, -1)):
+        D = np.diag([sx, sy, sx * sy * np.linalg.det(Uv.T @ Ux)])
+        starts.append(Uv.T @ D @ Ux)
+    sd = sv / np.sqrt(len(T))
+    shifts = [np.zeros(3)] + [sign * 0.5 * sd[a] * Uv[a] for a in (0, 1) for sign in (1.0, -1.0)]
+    found = []
+    for R0 in starts:
+        for dt in shifts:
+            fit = icp(R0, 1.0, cV + dt - R0 @ cX, coarse, scan_coarse, 8, False)
+            found.append((score(*fit, coarse, scan_coarse)[0], fit))
+    found.sort(key=lambda x: x[0])
+    best = None
+    for _, (R, s, t) in found[:keep]:
+        fit = plane_icp(*icp(R, s, t, fine, scan_fine, 5, False), fine, scan_fine, 15)
+        sc, ov = score(*fit, fine, scan_fine)
+        if best is None or sc < best[0]:
+            best = (sc, ov, fit)
+    sc, ov, (R, s, t) = best
+    return RigidPlacement(transform=Similarity(R, s, t), score=sc, overlap=ov, hypotheses=len(starts) * len(shifts))
 
 
 @dataclass(frozen=True, eq=False)

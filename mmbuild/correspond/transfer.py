@@ -35,8 +35,8 @@ from mmbuild.errors import InputError
 from mmbuild.geometry.laplacian import Eigenbasis, cached_eigenbasis
 from mmbuild.mesh import TexturedMesh, closest_points
 
-__all__ = ["Spectrum", "spectrum", "lifted_evecs", "LandmarkTransfer", "transfer_landmarks", "transfer_to_each", "shipped_reference",
-           "SHIPPED_REFERENCE_NAME"]
+__all__ = ["Spectrum", "spectrum", "lifted_evecs", "LandmarkTransfer", "transfer_landmarks", "register_landmarks",
+           "transfer_to_each", "shipped_reference", "SHIPPED_REFERENCE_NAME"]
 
 log = logging.getLogger(__name__)
 
@@ -58,6 +58,15 @@ REGISTER_SCHEDULE = (3, 6, 10, 16, 24, 32, 45, 60)
 #: Millimetres per standard deviation of appearance in the registration's closest points:
 #: measured (5 hard ICT scans, from the maps) 1.5 / 3 / 6 mm: 4.99 / 3.88 / 3.22 mm landmark error.
 COLOR_WEIGHT = 6.0
+
+#: Millimetres per standard deviation of appearance in :func:`register_landmarks`: on 6 hard ICT
+#: scans with per-person painted skin (one ICT reference), 0 / 3 / 6 mm gave 4.13 / 3.80 / 4.56 mm
+#: landmark error (brows, lashes and lips still correspond between people, the skin does not).
+REGISTER_COLOR_WEIGHT = 3.0
+
+#: Eigenfunctions of the reference's displacement in :func:`register_landmarks`, coarse to fine
+#: (the same 6 scans: up to 60 / 100: 3.80 / 3.66 mm).
+REGISTER_ONLY_SCHEDULE = (3, 6, 10, 16, 24, 32, 45, 60, 80, 100)
 
 #: Vertices of the shipped reference face (:func:`shipped_reference`).
 SHIPPED_REFERENCE_VERTICES = 8000
@@ -218,9 +227,10 @@ class LandmarkTransfer:
         barycentric coordinates applied to the matches of its triangle's corners.
     vertex_ids : (L,) int64
         The scan vertex nearest each transferred landmark.
-    C_rs : (k, k) float64
+    C_rs : (k, k) float64 or None
         Functional map: functions on the scan -> functions on the reference (in the bases
-        of the meshes the spectral work ran on: ``Spectrum.mesh`` where decimated).
+        of the meshes the spectral work ran on: ``Spectrum.mesh`` where decimated); ``None``
+        from :func:`register_landmarks`, which makes no map.
     p2p_rs : (n_r,) int64
         ``p2p_rs[i]`` = scan vertex matched to reference vertex ``i``.
     """
@@ -377,6 +387,67 @@ def transfer_landmarks(reference: TexturedMesh, scans: list, *, k: int = 30, k_b
     return out
 
 
+def register_landmarks(reference: TexturedMesh, scan: TexturedMesh, *, k_basis: int = 100,
+                       schedule=REGISTER_ONLY_SCHEDULE, color_weight: float = REGISTER_COLOR_WEIGHT,
+                       cache_dir=None, basis: Eigenbasis | None = None) -> LandmarkTransfer:
+    """Carry the reference's landmarks to a scan by registration alone (no functional map).
+
+    The reference is placed on the scan by a landmark-free search over orientations
+    (:func:`mmbuild.correspond.register.rigid_placement`: the scan may be in any pose and carry
+    more or less than the reference), then deformed onto it, coarse to fine, in the
+    reference's own Laplace–Beltrami eigenfunctions
+    (:func:`mmbuild.correspond.register.register_to_scan`, with a similarity in its rigid
+    stages and closest points in position and appearance). Only the reference's
+    eigenbasis is needed, so a scan costs the same whatever its density.
+
+    Measured (examples/bench_no_landmarks.py ``--stage correspond``, 6 hard ICT scans with
+    per-person painted skin): landmark error 3.8 mm from one ICT reference (functional maps
+    5.4 mm) and 6.3 mm from the shipped synthetic face (maps: 54 mm, they do not survive the
+    difference between the two faces' extents), about 3 s per scan.
+
+    Parameters
+    ----------
+    reference : TexturedMesh
+        With ``landmarks`` (L, 3).
+    scan : TexturedMesh
+    k_basis : int
+        Reference eigenpairs (the schedule is capped at it).
+    schedule : sequence of int
+        Eigenfunctions of the displacement in successive stages.
+    color_weight : float
+        Millimetres per standard deviation of appearance (0: geometry only).
+    cache_dir : path-like, optional
+        Eigenbasis cache.
+    basis : Eigenbasis, optional
+        The reference's, precomputed (with at least ``max(schedule)`` pairs, else capped).
+
+    Returns
+    -------
+    LandmarkTransfer
+        ``C_rs`` is ``None``; ``p2p_rs`` holds the scan vertex nearest each deformed
+        reference vertex.
+    """
+    from mmbuild.correspond.register import register_to_scan, rigid_placement
+
+    if reference.landmarks is None:
+        raise InputError(reference.source, "the reference needs landmarks to transfer")
+    if basis is None:
+        basis = cached_eigenbasis(reference.vertices, reference.faces, k=k_basis, cache_dir=cache_dir)
+    placed = rigid_placement(reference.vertices, reference.faces, scan.vertices, scan.faces)
+    log.debug("%s: reference placed, score %.2f mm, overlap %.2f", scan.name, placed.score, placed.overlap)
+    _, lm_face, lm_bary = closest_points(reference.vertices, reference.faces, reference.landmarks)
+    K = basis.evecs.shape[1]
+    reg = register_to_scan(reference.vertices, reference.faces, basis.evecs, lm_face, lm_bary, scan.vertices,
+                           scan.faces, placed.transform.apply(reference.vertices),
+                           schedule=[q for q in schedule if q <= K] or [K], scale=True,
+                           ref_colors=_colors(reference), scan_colors=_colors(scan), color_weight=color_weight)
+    log.debug("%s: registered, rms %.2f mm, %.0f %% kept", scan.name, reg.rms, 100 * reg.kept)
+    tree = cKDTree(scan.vertices)
+    p2p = tree.query(reg.vertices)[1].astype(np.int64)
+    ids = tree.query(reg.landmarks)[1].astype(np.int64)
+    return LandmarkTransfer(landmarks=reg.landmarks, vertex_ids=ids, C_rs=None, p2p_rs=p2p)
+
+
 def transfer_to_each(reference: TexturedMesh, items: list, load, *, k: int = 30, mode: str = "pairwise",
                      orthonormal: bool = False, refine: bool = True, extrinsic: bool = False, gmds: bool = False,
                      cache_dir=None, progress=None, engine=None, on_fault=None) -> list:
@@ -392,7 +463,9 @@ def transfer_to_each(reference: TexturedMesh, items: list, load, *, k: int = 30,
         returns its checked :class:`TexturedMesh`.
     load : callable
     k, mode, orthonormal, refine, extrinsic
-        As :func:`transfer_landmarks` (``mode="groupwise"`` maps the whole collection at once).
+        As :func:`transfer_landmarks` (``mode="groupwise"`` maps the whole collection at once);
+        ``mode="register"``: :func:`register_landmarks` instead of functional maps (a task per
+        scan).
     gmds : bool
         Refine each pairwise transfer by GMDS (:func:`gmds_refined`).
     cache_dir : path-like, optional
@@ -422,6 +495,18 @@ def transfer_to_each(reference: TexturedMesh, items: list, load, *, k: int = 30,
             raise exc
         on_fault(item, exc)
 
+    def per_scan(step, desc):
+        done = []
+        for item, out in zip(items, eng.try_map(step, items, desc=desc)):
+            if out.ok:
+                done.append((item, out.value))
+            else:
+                fault(item, out.error)
+        return done
+
+    if mode == "register":
+        basis = cached_eigenbasis(reference.vertices, reference.faces, k=100, cache_dir=cache_dir)
+        return per_scan(partial(_register_one, reference, basis, load), "correspond: registration")
     ref_spec = spectrum(reference, cache_dir=cache_dir)
     if mode == "groupwise":
         loaded = eng.try_map(partial(_load_with_spectrum, load, cache_dir), items, desc="correspond: spectra")
@@ -437,14 +522,12 @@ def transfer_to_each(reference: TexturedMesh, items: list, load, *, k: int = 30,
                                        orthonormal=orthonormal, refine=refine, extrinsic=extrinsic,
                                        spectra=[ref_spec] + [sp for _, _, sp in ok])
         return [(item, tr) for (item, _, _), tr in zip(ok, transfers)]
-    step = partial(_transfer_one, reference, ref_spec, load, cache_dir, k, refine, extrinsic, gmds)
-    done = []
-    for item, out in zip(items, eng.try_map(step, items, desc="correspond: maps")):
-        if out.ok:
-            done.append((item, out.value))
-        else:
-            fault(item, out.error)
-    return done
+    return per_scan(partial(_transfer_one, reference, ref_spec, load, cache_dir, k, refine, extrinsic, gmds),
+                    "correspond: maps")
+
+
+def _register_one(reference, basis, load, item):
+    return register_landmarks(reference, load(item), basis=basis)
 
 
 def _load_with_spectrum(load, cache_dir, item):

@@ -215,3 +215,74 @@ def test_smoothing_tps_with_local_residual_keeps_clean_landmarks():
     assert np.abs(map_points(maps[0], ref) - scan).max() < 0.1
     align_scans(scan[None], ref, (160, 160), None, maps.__getitem__, maps.__setitem__, noise=noise, flow=False)
     assert np.abs(map_points(maps[0], ref) - scan).mean() > 0.15  # the smoothing alone does not
+
+
+# --- one person's scans among other people's ------------------------------------------------------
+
+
+def _skin(seed, size=(128, 128)):
+    """A skin: band-limited random detail on a smooth tone (H, W, 3) float32."""
+    rng = np.random.default_rng(seed)
+    d = cv2.GaussianBlur(rng.standard_normal(size).astype(np.float32), (0, 0), 1.5)
+    tone = cv2.GaussianBlur(rng.random(size).astype(np.float32), (0, 0), 20.0)
+    lum = np.clip(0.5 + 0.5 * (tone - tone.mean()) + 0.15 * d / d.std(), 0, 1)
+    return np.repeat(lum[..., None], 3, axis=2)
+
+
+def test_pairwise_texture_agreement_finds_the_scans_of_one_person():
+    """Scans 0 and 2 share one skin (2 carries it 1.5 px off), 1 and 3 another, 4 its own:
+    the pairs of one skin correlate clearly, the others about 0, and the groups are exactly
+    {0, 2} and {1, 3}."""
+    from mmbuild.align.groupwise import pairwise_texture_agreement, same_skin_groups
+
+    size = (128, 128)
+    skins = [_skin(0), _skin(1), _skin(0), _skin(1), _skin(2)]
+    skins[2] = np.roll(skins[2], 1, axis=1)  # 1 px of misalignment left by the landmarks ...
+    maps = [identity_map(size) for _ in skins]
+    maps[2] = maps[2] + np.float32([0.5, 0.0])  # ... and half a pixel more in the map
+    masks = [np.ones(size, bool) for _ in skins]
+    masks[3][:, :40] = False  # a scan that sees less
+    A = pairwise_texture_agreement(5, lambda i: (skins[i], masks[i]), lambda i: maps[i], sigma=1.0, stride=1)
+    assert A.shape == (5, 5) and np.allclose(A, A.T, equal_nan=True) and np.allclose(np.diag(A), 1.0)
+    same = {(0, 2), (1, 3)}
+    for i in range(5):
+        for j in range(i + 1, 5):
+            if (i, j) in same:
+                assert A[i, j] > 0.3, (i, j, A[i, j])
+            else:
+                assert abs(A[i, j]) < 0.1, (i, j, A[i, j])
+    assert same_skin_groups(A, 0.15) == [[0, 2], [1, 3]]
+    assert same_skin_groups(np.eye(3), 0.15) == []
+    with pytest.raises(ValueError, match="square"):
+        same_skin_groups(np.ones((2, 3)), 0.15)
+
+
+def test_flow_within_the_scans_that_share_a_skin():
+    """Three people's skins, the first twice with a 3 px shift the landmarks do not see: with
+    the groupwise flow gated off (different people), the flow still runs within the pair and
+    brings its two maps together (shift 3 -> < 0.4 px); the other scans keep their TPS maps."""
+    from mmbuild.align.groupwise import align_scans
+
+    size = (128, 128)
+    big = [_skin(s, (160, 160)) for s in (0, 1, 2)]
+    d = 3
+    tex = [big[0][16:144, 16:144], np.roll(big[0], d, axis=1)[16:144, 16:144], big[1][16:144, 16:144],
+           big[2][16:144, 16:144]]
+    mask = np.ones(size, bool)
+    lm = np.array([[30.0, 30.0], [98.0, 30.0], [30.0, 98.0], [98.0, 98.0], [64.0, 64.0]])
+    scan_px = np.stack([lm] * 4)
+    maps, called = {}, []
+
+    def groups():
+        called.append(True)
+        return [[0, 1]]
+
+    res = align_scans(scan_px, lm, size, lambda i: (tex[i][:, :, :1], mask), maps.__getitem__, maps.__setitem__,
+                      flow_rounds=3, flow_gate=lambda: False, same_skin=groups, same_skin_rounds=3, anchor=False,
+                      flow_kwargs={"preset": "medium", "smooth": 2.0, "max_flow_px": 8.0})
+    inner = (slice(24, 104), slice(24, 104))
+    dx = [float((maps[i] - identity_map(size))[inner][..., 0].mean()) for i in range(4)]
+    assert called and not res.flowed and len(res.history) == 3
+    assert abs((dx[1] - dx[0]) - d) < 0.4, dx  # scan 1's pixel x shows scan 0's pixel x - d
+    assert abs(dx[0] + dx[1]) < 0.4 * d, dx  # onto the pair's mean: they meet about halfway
+    assert abs(dx[2]) < 1e-3 and abs(dx[3]) < 1e-3  # TPS through exact landmarks: the identity

@@ -68,3 +68,47 @@ def test_registration_recovers_the_landmarks_of_a_moved_remesh(two_faces):
     assert err.mean() < 1.5  # measured 1.05 mm (from 12.9 mm at the start)
     assert np.allclose(reg.rotation @ reg.rotation.T, np.eye(3), atol=1e-9) and reg.scale == 1.0
     assert reg.vertices.shape == ref.vertices.shape and not np.shares_memory(reg.vertices, ref.vertices)
+
+
+@pytest.mark.parametrize("angles", [(0.0, 0.0, 0.0), (25.0, -40.0, 10.0), (90.0, 0.0, 60.0), (0.0, 180.0, 0.0),
+                                    (150.0, 70.0, -120.0)])
+def test_rigid_placement_finds_any_pose_without_landmarks(two_faces, angles):
+    """The same face, remeshed, turned by any rotation and moved by 80 mm: the landmark-free
+    search recovers the rotation to within 2° and the landmarks to within 1.5 mm."""
+    from mmbuild.correspond.register import rigid_placement
+
+    ref, scan = two_faces
+    R = _rotation(*np.deg2rad(angles))
+    t = np.array([40.0, -60.0, 30.0])
+    moved = scan.transformed(R, t)
+    pl = rigid_placement(ref.vertices, ref.faces, moved.vertices, moved.faces)
+    truth = procrustes(ref.landmarks, moved.landmarks, scale=False)
+    dR = pl.transform.rotation @ truth.rotation.T
+    deg = np.rad2deg(np.arccos(np.clip((np.trace(dR) - 1) / 2, -1.0, 1.0)))
+    err = np.linalg.norm(pl.transform.apply(ref.landmarks) - moved.landmarks, axis=1)
+    assert deg < 2.0 and err.mean() < 1.5, (deg, err.mean())
+    assert abs(pl.transform.scale - 1.0) < 0.03 and pl.overlap > 0.9 and pl.hypotheses == 140
+    assert pl.score < 1.0
+
+
+def test_rigid_placement_of_a_face_on_a_larger_head_and_bad_input(two_faces):
+    """The scan carries more than the reference (a cropped reference is placed on the whole
+    face) and is scaled by 1.1: placed to within 2 mm, the scale found; bad arguments are named."""
+    from mmbuild.correspond.register import rigid_placement
+
+    ref, scan = two_faces
+    keep = ref.vertices[:, 1] > ref.landmarks[33, 1] - 5.0  # the reference above the mouth only
+    fk = ref.faces[keep[ref.faces].all(axis=1)]
+    used = np.unique(fk)
+    remap = np.full(ref.n_vertices, -1)
+    remap[used] = np.arange(len(used))
+    R = _rotation(*np.deg2rad([10.0, 30.0, -15.0]))
+    moved = scan.transformed(R, [5.0, 10.0, -20.0])
+    big = moved.vertices * 1.1
+    pl = rigid_placement(ref.vertices[used], remap[fk], big, moved.faces)
+    err = np.linalg.norm(pl.transform.apply(ref.landmarks) - moved.landmarks * 1.1, axis=1)
+    assert err.mean() < 2.0 and abs(pl.transform.scale - 1.1) < 0.03, (err.mean(), pl.transform.scale)
+    with pytest.raises(InputError, match="scan_vertices"):
+        rigid_placement(ref.vertices, ref.faces, big[:, :2], moved.faces)
+    with pytest.raises(InputError, match="scale_range"):
+        rigid_placement(ref.vertices, ref.faces, big, moved.faces, scale_range=(1.1, 1.3))

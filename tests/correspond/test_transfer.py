@@ -37,7 +37,11 @@ def test_groupwise_transfer_has_no_flip(faces, spectra, orthonormal):
     check_transfer(res, faces)
 
 
-def check_transfer(res, faces, bound=4.5, wrong_side=0.0):
+#: Measured 1.00 mm from another synthetic face (the maps: 2.72 mm), 0.73 mm from the shipped one.
+REGISTER_BOUND = 1.6
+
+
+def check_transfer(res, faces, bound=4.5, wrong_side=0.0, n_ref=None):
     errs, flips, n_lateral = [], 0, 0
     for r, f in zip(res, faces[1:]):
         truth = f.mesh.landmarks
@@ -48,9 +52,9 @@ def check_transfer(res, faces, bound=4.5, wrong_side=0.0):
         lateral = np.abs(x_true) > 15.0
         flips += int(np.sum(np.sign(x_est[lateral]) != np.sign(x_true[lateral])))
         n_lateral += int(lateral.sum())
-        assert r.p2p_rs.shape == (faces[0].mesh.n_vertices,) and r.p2p_rs.max() < f.mesh.n_vertices
+        assert r.p2p_rs.shape == (n_ref or faces[0].mesh.n_vertices,) and r.p2p_rs.max() < f.mesh.n_vertices
     e = np.concatenate(errs)
-    print(f"\nfunctional-map landmark transfer: mean {e.mean():.2f} mm, median {np.median(e):.2f}, "
+    print(f"\nlandmark transfer: mean {e.mean():.2f} mm, median {np.median(e):.2f}, "
           f"95th pct {np.percentile(e, 95):.2f} mm; lateral landmarks on the wrong side: {flips}")
     assert flips <= wrong_side * n_lateral
     assert e.mean() < bound
@@ -74,8 +78,8 @@ def _gt_error(res):
 
 
 def test_build_with_one_landmarked_reference(tmp_path, gl_rasteriser):
-    """10 scans without landmarks get them from functional maps (one landmarked reference); the
-    model's correspondence error stays near the fully landmarked build's."""
+    """10 scans without landmarks get them from the one landmarked reference (registered onto
+    each); the model's correspondence error stays near the fully landmarked build's."""
     faces = synth.make_database(11, seed=11, n_vertices=8000, pose="random", atlas="shuffled")
     truth = [{"gt_s": f.st[:, 0], "gt_t": f.st[:, 1]} for f in faces]
     cfg = BuildConfig.from_dict({"uv.size": 512, "template.spacing": 2.0})
@@ -86,12 +90,12 @@ def test_build_with_one_landmarked_reference(tmp_path, gl_rasteriser):
         res = build(scans, tmp_path / f"u{unl}", cfg, attributes=truth, rasteriser=gl_rasteriser)
         assert len(res.names) == len(faces) and not res.failed
         out[unl] = _gt_error(res)
-    print(f"\nbuild, landmarked: {out[False].mean:.3f} mm; 1 landmarked + {len(faces) - 1} functional-map: "
+    print(f"\nbuild, landmarked: {out[False].mean:.3f} mm; 1 landmarked + {len(faces) - 1} registered: "
           f"{out[True].mean:.3f} mm (ratio {out[True].mean / out[False].mean:.2f})")
-    # measured 0.926 vs 0.570 mm (1.62x): ZoomOut-refined maps, barycentric landmark transfer,
-    # a first flow round onto the landmarked scan and a second pass from the re-read landmarks
-    # (1.29 mm = 2.3x with one pass of flow onto the mean of all scans). The rest is near the
-    # landmarks, exact in the landmarked build (examples/bench_unlandmarked_build.py)
+    # measured 0.928 vs 0.687 mm (1.35x) with the default registration (functional maps: 0.926 vs
+    # 0.570 mm, 1.62x, at an earlier commit); a first flow round onto the landmarked scan and a
+    # second pass from the re-read landmarks. The rest is near the landmarks, exact in the
+    # landmarked build (examples/bench_unlandmarked_build.py)
     assert out[True].mean < 1.0 and out[True].mean < 1.75 * out[False].mean
     # the transferred landmarks are cached: a re-run recomputes nothing
     scans = [f.mesh.replace(name=f"f{i}", landmarks=f.mesh.landmarks if i == 0 else None)
@@ -129,10 +133,10 @@ def test_build_without_any_landmarks(tmp_path, gl_rasteriser, caplog):
     print(f"\nbuild, landmarked: {out[False].mean:.3f} mm; no landmarks at all (shipped reference): "
           f"{out[True].mean:.3f} mm (ratio {out[True].mean / out[False].mean:.2f})")
     assert any("shipped reference" in r.getMessage() for r in caplog.records)
-    # measured 0.952 vs 0.512 mm (1.86x; 0.888 = 1.73x with correspond_extrinsic): issue 12 asks
-    # for 1.5x, not reached yet; this bound
-    # guards the shipped-reference build against regressions
-    assert out[True].mean < 2.0 * out[False].mean
+    # measured 0.920 vs 0.574 mm (1.60x) with the default registration (functional maps: 0.952 vs
+    # 0.512 mm, 1.86x): issue 12 asks for 1.5x, not reached yet; this bound guards the
+    # shipped-reference build against regressions
+    assert out[True].mean < 1.8 * out[False].mean
 
 
 def test_feature_matches_sharpen_a_build_of_one_person(tmp_path, gl_rasteriser, caplog):
@@ -149,7 +153,8 @@ def test_feature_matches_sharpen_a_build_of_one_person(tmp_path, gl_rasteriser, 
     for name, unl, fm in (("landmarked", False, False), ("fmaps", True, False), ("fmaps+matches", True, True)):
         scans = [f.mesh.replace(name=f"e{i}", landmarks=f.mesh.landmarks if (i == 0 or not unl) else None)
                  for i, f in enumerate(faces)]
-        cfg = BuildConfig.from_dict({"uv.size": 512, "template.spacing": 2.0, "align.feature_matches": fm})
+        cfg = BuildConfig.from_dict({"uv.size": 512, "template.spacing": 2.0, "align.feature_matches": fm,
+                                     "correspond.mode": "pairwise"})
         with caplog.at_level(logging.INFO, logger="mmbuild.build"):
             res = build(scans, tmp_path / name, cfg, attributes=truth, rasteriser=gl_rasteriser)
         assert not res.failed
@@ -183,7 +188,7 @@ def test_cli_build_with_feature_matches_from_files(tmp_path, caplog):
             save_landmarks(scans / "e0.ljson", f.mesh.landmarks)
     with caplog.at_level(logging.INFO, logger="mmbuild.build"):
         rc = main(["build", str(scans), "-o", str(tmp_path / "out"), "--size", "256", "--feature-matches",
-                   "--workers", "1"])
+                   "--correspond", "pairwise", "--workers", "1"])
     assert rc == 0 and (tmp_path / "out" / "model.h5").is_file()
     assert not (tmp_path / "out" / "failed.json").exists()
     counts = [int(r.getMessage().split("->")[1].split()[0]) for r in caplog.records
@@ -216,3 +221,72 @@ def test_gmds_landmarks_for_a_build_of_one_person(tmp_path, gl_rasteriser, caplo
     print(f"\none person, 3 expression scans: landmark error fmaps {lm_err['pairwise']:.2f} mm, "
           f"fmaps + GMDS {lm_err['gmds']:.2f} mm")
     assert lm_err["gmds"] < 1.25 * lm_err["pairwise"] and lm_err["gmds"] < 4.0
+
+
+def test_registration_transfer_accuracy_and_no_flip(faces):
+    """`register_landmarks`: the reference placed on each posed scan without landmarks and
+    registered onto it carries its landmarks to a few millimetres, never to the wrong side."""
+    from mmbuild.correspond.transfer import register_landmarks
+
+    ref = faces[0].mesh
+    res = [register_landmarks(ref, f.mesh.replace(landmarks=None)) for f in faces[1:]]
+    assert all(r.C_rs is None for r in res)
+    check_transfer(res, faces, bound=REGISTER_BOUND)
+    with pytest.raises(ValueError, match="reference needs landmarks"):
+        register_landmarks(ref.replace(landmarks=None), faces[1].mesh)
+
+
+def test_registration_from_the_shipped_reference(faces):
+    """The shipped synthetic face registered onto posed synthetic scans of other people."""
+    from mmbuild.correspond.transfer import register_landmarks, shipped_reference
+
+    ref = shipped_reference()
+    res = [register_landmarks(ref, f.mesh.replace(landmarks=None)) for f in faces[1:]]
+    check_transfer(res, faces, bound=REGISTER_BOUND, n_ref=ref.n_vertices)
+
+
+def test_cli_correspond_without_any_landmarks(tmp_path, capfd):
+    """`mmbuild correspond` on a folder with no landmark file: the shipped reference is
+    registered onto every scan, which gets its 68 landmarks (a few mm from the truth)."""
+    from mmbuild.cli import main
+    from mmbuild.io import load_landmarks, save_mesh_obj
+
+    faces = synth.make_database(2, seed=9, n_vertices=5000, pose="random")
+    scans = tmp_path / "scans"
+    scans.mkdir()
+    for i, f in enumerate(faces):
+        save_mesh_obj(scans / f"s{i}.obj", f.mesh.replace(landmarks=None))
+    assert main(["correspond", str(scans), "-o", str(tmp_path / "out"), "-q"]) == 0
+    said = capfd.readouterr().out
+    assert "registration from the shipped reference mmbuild-mean-face to 2 scan(s)" in said
+    for i, f in enumerate(faces):
+        lm = load_landmarks(tmp_path / "out" / f"s{i}.ljson")
+        assert np.linalg.norm(lm - f.mesh.landmarks, axis=1).mean() < 2.5
+        assert (tmp_path / "out" / f"s{i}.p2p.npy").is_file()
+        assert not (tmp_path / "out" / f"s{i}.fmap.npy").exists()
+    assert main(["correspond", str(scans), "-o", str(tmp_path / "o2"), "-q", "--groupwise"]) == 2
+    assert "--groupwise" in capfd.readouterr().err
+
+
+def test_shipped_reference_registers_onto_a_real_scan_in_any_pose():
+    """menpo3d's real James scan (BSD-3), its landmark file withheld and turned by 120°: the
+    shipped synthetic face lands its landmarks a few mm from the hand-placed ones (measured mean
+    6.0 mm, median 4.5, the same for 0°, 20°, 90° and 180°; functional maps from the same
+    reference: 119 mm)."""
+    from conftest import require_data
+
+    from mmbuild.correspond.transfer import register_landmarks, shipped_reference
+    from mmbuild.datasets.synth.faces import _rotation
+    from mmbuild.io import load_landmarks, load_mesh
+
+    scan = load_mesh(require_data("menpo3d-james", "james.obj"))
+    truth = load_landmarks(require_data("menpo3d-james", "james.ljson"))
+    R, t = _rotation(*np.deg2rad([120.0, 30.0, -50.0])), np.array([300.0, -20.0, 45.0])
+    moved = scan.replace(vertices=scan.vertices @ R.T + t, landmarks=None)
+    tr = register_landmarks(shipped_reference(), moved)
+    err = np.linalg.norm(tr.landmarks - (truth @ R.T + t), axis=1)
+    print(f"\nshipped reference on James at 120°: landmark error mean {err.mean():.2f} mm, "
+          f"median {np.median(err):.2f} mm")
+    assert err.mean() < 8.0 and np.median(err) < 6.0
+    # the inner face (brows, nose, eyes, mouth) is closer than the jaw contour
+    assert err[17:].mean() < err.mean()

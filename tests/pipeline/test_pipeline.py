@@ -344,3 +344,50 @@ def test_eos_export_loads_in_eos_and_fits_projected_landmarks(builds, tmp_path):
         mesh, _, coeffs, _ = eos.fitting.fit_shape_and_pose(back, marks, mapper, 512, 512, lambda_identity=1.0)
         assert len(mesh.vertices) == model.n_vertices
         assert abs(coeffs[0] - alpha[0]) < 0.6, coeffs[:3]
+
+
+def test_a_build_of_several_people_flows_within_each_persons_scans(tmp_path, gl_rasteriser, caplog):
+    """Four ICT-FaceKit people with their own painted skins, two expression scans each: the
+    skin check stops the flow across people, the pairwise agreement finds exactly the four
+    pairs, the flow runs within each, and the build is no less consistent than without it."""
+    import logging
+
+    from conftest import require_data
+
+    from mmbuild.datasets import ict
+
+    data = ict.load_ict(require_data("ict-facekit", "ict_facekit_light.npz"))
+    rng = np.random.default_rng(4)
+    scans, truths = [], []
+    for p in range(4):
+        ident = ict.random_identity(rng, scale=1.5)
+        for e in range(2):
+            expr = {"browInnerUp_L": 0.8, "browInnerUp_R": 0.8, "browOuterUp_L": 0.6, "browOuterUp_R": 0.6,
+                    "jawOpen": 0.3} if e else None
+            m, t = ict.make_ict_scan(data, identity=ident, expression=expr, n_vertices=10000, seed=60 + 2 * p + e,
+                                     texture_size=512, texture_seed=300 + p, rings=0, name=f"p{p}e{e}")
+            scans.append(m)
+            truths.append(t.attributes())
+    err = {}
+    for on in (True, False):
+        # (the group's median skin agreement measured 0.24: held below the gate's threshold here)
+        cfg = BuildConfig.from_dict({"uv.size": 512, "template.spacing": 2.0, "flow.same_skin": on,
+                                     "flow.skin_threshold": 0.3})
+        with caplog.at_level(logging.INFO, logger="mmbuild"):
+            res = build(scans, tmp_path / f"b{on}", cfg, attributes=truths, rasteriser=gl_rasteriser)
+        assert not res.failed
+        err[on] = ict.correspondence_error(res).mean
+        said = [r.getMessage() for r in caplog.records]
+        caplog.clear()
+        assert any("flow skipped" in m for m in said)
+        if on:
+            assert any("4 group(s) of scans share a skin" in m and "p0e0, p0e1; p1e0, p1e1; p2e0, p2e1; p3e0, p3e1"
+                       in m for m in said)
+            assert sum("flow within 2 scans" in m for m in said) == 4
+        else:
+            assert not any("share a skin" in m for m in said)
+    print(f"\nfour people x 2 expressions: spread {err[False]:.3f} mm without, {err[True]:.3f} mm with the flow "
+          "within each person")
+    # measured 1.054 vs 1.053 mm at this size: no gain at 512², where the flow's detail is coarse
+    # (examples/bench_across_people.py, 10 people x 2 at 1024²: 1.38 -> 1.26 mm); it must not hurt
+    assert err[True] < 1.03 * err[False]
