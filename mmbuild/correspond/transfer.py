@@ -68,6 +68,11 @@ REGISTER_COLOR_WEIGHT = 3.0
 #: (the same 6 scans: up to 60 / 100: 3.80 / 3.66 mm).
 REGISTER_ONLY_SCHEDULE = (3, 6, 10, 16, 24, 32, 45, 60, 80, 100)
 
+#: Below this share of the reference within 3 mm of the scan after the rigid search,
+#: :func:`register_landmarks` also starts from the landmarks the shipped face finds (6 hard ICT
+#: scans of a second sample: one placement 42 mm off had 0.34, the good ones 0.47-0.74).
+SUSPECT_OVERLAP = 0.4
+
 #: Vertices of the shipped reference face (:func:`shipped_reference`).
 SHIPPED_REFERENCE_VERTICES = 8000
 
@@ -88,6 +93,14 @@ def _shipped_reference() -> TexturedMesh:
     face = make_face(n_vertices=SHIPPED_REFERENCE_VERTICES, seed=20261218, texture_size=512,
                      name=SHIPPED_REFERENCE_NAME)
     return face.mesh.replace(source=f"<{SHIPPED_REFERENCE_NAME}: synthetic mean face, mmbuild.datasets.synth>")
+
+
+@lru_cache(maxsize=1)
+def _shipped_basis() -> Eigenbasis:
+    from mmbuild.geometry.laplacian import eigenbasis
+
+    ref = _shipped_reference()
+    return eigenbasis(ref.vertices, ref.faces, k=100)
 
 
 def shipped_reference() -> TexturedMesh:
@@ -398,7 +411,10 @@ def register_landmarks(reference: TexturedMesh, scan: TexturedMesh, *, k_basis: 
     reference's own Laplace–Beltrami eigenfunctions
     (:func:`mmbuild.correspond.register.register_to_scan`, with a similarity in its rigid
     stages and closest points in position and appearance). Only the reference's
-    eigenbasis is needed, so a scan costs the same whatever its density.
+    eigenbasis is needed, so a scan costs the same whatever its density. Where the rigid
+    search leaves less than ``SUSPECT_OVERLAP`` of a landmarked scan on the scan, the shipped
+    face is registered too, the reference is also started from its landmarks, and of the two
+    registrations the one that agrees with them is kept.
 
     Measured (examples/bench_no_landmarks.py ``--stage correspond``, 6 hard ICT scans with
     per-person painted skin): landmark error 3.8 mm from one ICT reference (functional maps
@@ -433,14 +449,29 @@ def register_landmarks(reference: TexturedMesh, scan: TexturedMesh, *, k_basis: 
         raise InputError(reference.source, "the reference needs landmarks to transfer")
     if basis is None:
         basis = cached_eigenbasis(reference.vertices, reference.faces, k=k_basis, cache_dir=cache_dir)
+    from mmbuild.geometry.procrustes import procrustes
+
     placed = rigid_placement(reference.vertices, reference.faces, scan.vertices, scan.faces)
     log.debug("%s: reference placed, score %.2f mm, overlap %.2f", scan.name, placed.score, placed.overlap)
+    starts, guess = [placed.transform], None
+    if placed.overlap < SUSPECT_OVERLAP and reference.name != SHIPPED_REFERENCE_NAME:
+        # a doubtful placement (little of the reference lies on the scan): a second start from
+        # where the shipped face, registered the same way, puts the landmarks
+        guess = register_landmarks(shipped_reference(), scan, basis=_shipped_basis(),
+                                   color_weight=color_weight).landmarks
+        starts.append(procrustes(reference.landmarks, guess, scale=True))
     _, lm_face, lm_bary = closest_points(reference.vertices, reference.faces, reference.landmarks)
     K = basis.evecs.shape[1]
-    reg = register_to_scan(reference.vertices, reference.faces, basis.evecs, lm_face, lm_bary, scan.vertices,
-                           scan.faces, placed.transform.apply(reference.vertices),
-                           schedule=[q for q in schedule if q <= K] or [K], scale=True,
-                           ref_colors=_colors(reference), scan_colors=_colors(scan), color_weight=color_weight)
+    regs = [register_to_scan(reference.vertices, reference.faces, basis.evecs, lm_face, lm_bary, scan.vertices,
+                             scan.faces, st.apply(reference.vertices),
+                             schedule=[q for q in schedule if q <= K] or [K], scale=True,
+                             ref_colors=_colors(reference), scan_colors=_colors(scan), color_weight=color_weight)
+            for st in starts]
+    # of the two, the one whose landmarks agree with the shipped face's
+    reg = regs[0] if guess is None else min(regs, key=lambda r: float(np.linalg.norm(r.landmarks - guess, axis=1).mean()))
+    if guess is not None:
+        log.info("%s: doubtful placement (overlap %.2f); %s start kept", scan.name, placed.overlap,
+                 "the shipped face's" if reg is regs[-1] else "its own")
     log.debug("%s: registered, rms %.2f mm, %.0f %% kept", scan.name, reg.rms, 100 * reg.kept)
     tree = cKDTree(scan.vertices)
     p2p = tree.query(reg.vertices)[1].astype(np.int64)
