@@ -16,8 +16,9 @@ noisy    4 people x 2 expressions, open mouths, 20° pose, 0.3 mm noise, ~8k
 person   1 person x 8 expressions
 ======== =========================================================================
 
-Each set is built with TPS only, the defaults before issue 11, those of its first round and
-the current defaults (groupwise sliding, the template under the chin too), and scored
+Each set is built with TPS only, the defaults before issue 11, those of its first round, those
+of its third (``cylinder``: the cylinder unwrap) and the current defaults (groupwise sliding, the
+capsule unwrap, the template under the chin to 20 mm from the jaw), and scored
 as the correspondence spread on the ICT neutral face (per template vertex, the mean
 distance of its ground-truth points over the scans from their mean; mean and 95th
 percentile), the coverage (share of template vertices present over the scans), the share of
@@ -54,15 +55,18 @@ SETS = {
     "person": dict(people=1, expr=8, open=0.3, verts=(8000, 60000), pose=20.0, noise=(0.1, 0.3), lm=0.0),
 }
 QUICK = {"neutral": 8, "expr": 4, "noisy": 4, "person": 1}  # people per set with --quick
+#: the defaults of the third issue-11 round: the cylinder unwrap, under the chin as far as the
+#: cylinder does not see the surface end-on
+CYLINDER = {"uv.projection": "cylindrical", "template.below_jaw": 1000.0}
 #: the alignment defaults before issue 11 (TPS interpolating the landmarks, flow on texture +
 #: mean curvature anchored at the landmarks, the landmark-hull template)
 PREVIOUS = {"align.landmark_noise": "off", "flow.skin_check": False, "flow.channels": ("texture", "curvature"),
-            "template.region": "face", "slide.rounds": 0}
+            "template.region": "face", "slide.rounds": 0, **CYLINDER}
 #: the defaults of the first issue-11 round (noisy-landmark TPS, flow only within a person,
 #: the template down to the jaw line, no sliding)
-ROUND1 = {"template.region": "shared", "slide.rounds": 0}
-CONFIGS = {"tps": dict(PREVIOUS, **{"flow.enabled": False}), "previous": PREVIOUS, "round1": ROUND1, "new": {},
-           "new-shared": {"template.region": "shared"}}
+ROUND1 = {"template.region": "shared", "slide.rounds": 0, **CYLINDER}
+CONFIGS = {"tps": dict(PREVIOUS, **{"flow.enabled": False}), "previous": PREVIOUS, "round1": ROUND1,
+           "cylinder": CYLINDER, "new": {}, "new-shared": {"template.region": "shared"}}
 DIST_BINS = (0.0, 3.0, 8.0, 15.0, 25.0, 40.0, np.inf)
 REGIONS = ("forehead", "eyes", "nose", "mouth/chin", "cheeks", "sides")
 
@@ -180,10 +184,13 @@ def _row(cells) -> str:
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--set", action="append", choices=list(SETS), help="sets to run (default: all)")
-    ap.add_argument("--configs", nargs="+", default=["tps", "previous", "round1", "new"], choices=list(CONFIGS),
+    ap.add_argument("--configs", nargs="+", default=["tps", "previous", "round1", "cylinder", "new"],
+                    choices=list(CONFIGS),
                     help="tps / previous: TPS only and the flow defaults before issue 11; round1: the defaults "
-                         "of the first issue-11 round (no sliding, template down to the jaw line); new: the "
-                         "current defaults; new-shared: with template.region='shared'")
+                         "of the first issue-11 round (no sliding, template down to the jaw line); cylinder: "
+                         "today's defaults with the cylinder unwrap of the third round; new: the current "
+                         "defaults (capsule unwrap, under the chin 20 mm from the jaw); new-shared: with "
+                         "template.region='shared'")
     ap.add_argument("--size", type=int, default=1024, help="UV image size (px)")
     ap.add_argument("--quick", action="store_true", help="fewer people per set, 512 px unless --size is given")
     ap.add_argument("--people", type=int, default=None, help="people per set (overrides the set)")

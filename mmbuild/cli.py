@@ -1,6 +1,6 @@
 """The ``mmbuild`` command line: one subcommand per stage.
 
-    mmbuild unwrap SCAN... -o OUT [--projection cylindrical|spherical] [--size 1024]
+    mmbuild unwrap SCAN... -o OUT [--projection capsule|cylindrical|spherical] [--size 1024]
     mmbuild synth -o OUT [-n 5] [--vertices 30000]   # write built-in synthetic scans
     mmbuild build SCANS_DIR -o OUT [--config build.toml]
     mmbuild correspond SCANS_DIR -o OUT              # landmarks for unlandmarked scans
@@ -516,7 +516,7 @@ def build_parser() -> argparse.ArgumentParser:
     u.add_argument("scans", nargs="+", type=Path,
                    help="mesh files (OBJ, PLY, GLB/glTF, OFF); sidecar files matched by a glob are skipped")
     u.add_argument("-o", "--output", type=Path, required=True, help="output folder")
-    u.add_argument("--projection", choices=("cylindrical", "spherical"), default="cylindrical",
+    u.add_argument("--projection", choices=("capsule", "cylindrical", "spherical"), default="capsule",
                    help="unwrapping projection")
     u.add_argument("--size", type=size, default=1024, help="UV image size in pixels (square)")
     u.add_argument("--orientation", choices=("auto", "procrustes", "keep", "pca"), default="auto",
@@ -552,8 +552,9 @@ def build_parser() -> argparse.ArgumentParser:
     bd.add_argument("scans_dir", type=Path, help="folder of scans with sidecars, or with a scans.csv manifest")
     bd.add_argument("-o", "--output", type=Path, required=True, help="output folder")
     bd.add_argument("--config", type=Path, default=None, help="TOML file of BuildConfig sections ([uv], [flow], ...)")
-    bd.add_argument("--projection", choices=("cylindrical", "spherical"), default=None,
-                    help="unwrapping projection (default: cylindrical)")
+    bd.add_argument("--projection", choices=("auto", "capsule", "cylindrical", "spherical"), default=None,
+                    help="unwrapping projection (default: auto = the capsule when every scan has landmarks, "
+                         "else the cylinder)")
     bd.add_argument("--size", type=size, default=None, help="UV image size (default: 1024)")
     bd.add_argument("--flow-rounds", dest="flow_rounds", type=_positive_int(0, 20), default=None,
                     help="groupwise flow rounds (default: 3)")

@@ -29,6 +29,38 @@ def cylinder(radius=50.0, height=120.0, n_theta=96, n_y=40, *, closed=True, thet
     return v, np.concatenate(faces).astype(np.int64), T.ravel(), Y.ravel()
 
 
+def _ring_faces(n_rows, n_cols):
+    """Triangles of a grid of ``n_rows`` rings of ``n_cols`` vertices closed around the y
+    axis (row-major, rows bottom to top), facing outwards."""
+    idx = np.arange(n_rows * n_cols).reshape(n_rows, n_cols)
+    faces = []
+    for j in range(n_cols):
+        j1 = (j + 1) % n_cols
+        a, b = idx[:-1, j], idx[:-1, j1]
+        c, d = idx[1:, j], idx[1:, j1]
+        faces.append(np.stack([a, b, d], 1))
+        faces.append(np.stack([a, d, c], 1))
+    return np.concatenate(faces).astype(np.int64)
+
+
+def capsule(radius=50.0, height=60.0, n_theta=96, n_s=60):
+    """A capsule around the y axis: a cylinder ``0 <= y <= height`` on a hemisphere of the same
+    radius centred at the origin (the bottom pole ring left out), faces facing outwards.
+
+    Returns vertices (n, 3), faces (m, 3), theta (n,) and the capsule height coordinate
+    ``h`` (n,) of :func:`mmbuild.uv.layout.project` with pivot ``(0, radius)``: ``y`` on the
+    cylinder, ``-radius * φ`` on the hemisphere (``φ`` the angle below the equator).
+    """
+    th = -np.pi + 2 * np.pi * (np.arange(n_theta) + 0.5) / n_theta
+    hs = np.linspace(-0.45 * np.pi * radius, height, n_s)
+    T, H = np.meshgrid(th, hs)
+    phi = np.clip(-H / radius, 0.0, None)
+    rho = np.where(H >= 0, radius, radius * np.cos(phi))
+    Y = np.where(H >= 0, H, -radius * np.sin(phi))
+    v = np.stack([rho * np.sin(T), Y, rho * np.cos(T)], axis=-1).reshape(-1, 3)
+    return v, _ring_faces(n_s, n_theta), T.ravel(), H.ravel()
+
+
 def uv_sphere(radius=50.0, n_phi=96, n_el=48):
     """A latitude/longitude sphere without pole vertices (rings from -80° to 80°)."""
     ph = -np.pi + 2 * np.pi * (np.arange(n_phi) + 0.5) / n_phi
@@ -36,15 +68,7 @@ def uv_sphere(radius=50.0, n_phi=96, n_el=48):
     P, E = np.meshgrid(ph, el)
     v = np.stack([radius * np.cos(E) * np.sin(P), radius * np.sin(E), radius * np.cos(E) * np.cos(P)],
                  axis=-1).reshape(-1, 3)
-    idx = np.arange(n_el * n_phi).reshape(n_el, n_phi)
-    faces = []
-    for j in range(n_phi):
-        j1 = (j + 1) % n_phi
-        a, b = idx[:-1, j], idx[:-1, j1]
-        c, d = idx[1:, j], idx[1:, j1]
-        faces.append(np.stack([a, b, d], 1))
-        faces.append(np.stack([a, d, c], 1))
-    return v, np.concatenate(faces).astype(np.int64), P.ravel(), E.ravel()
+    return v, _ring_faces(n_el, n_phi), P.ravel(), E.ravel()
 
 
 def grid_faces(nx, ny):

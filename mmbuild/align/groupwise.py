@@ -29,7 +29,7 @@ from mmbuild.align.flow import compose_maps, estimate_flow
 from mmbuild.align.tps import dense_map, fit_tps
 from mmbuild.align.warps import identity_map, warp_image, warp_mask
 from mmbuild.engine import LocalEngine
-from mmbuild.uv.layout import UVLayout, project
+from mmbuild.uv.layout import UVLayout
 
 __all__ = ["pairwise_texture_agreement", "same_skin_groups", "landmark_pixels", "map_points", "reference_landmarks", "tps_map", "feature_control_points",
            "flow_feature", "FlowRound",
@@ -54,7 +54,7 @@ def landmark_pixels(placed_landmarks: np.ndarray, layout: UVLayout, size) -> np.
     (L, 2) float64
         ``(x = column, y = row)``.
     """
-    c = project(np.asarray(placed_landmarks, dtype=np.float64), layout.projection)
+    c = layout.project(np.asarray(placed_landmarks, dtype=np.float64))
     return layout.uv_to_pixel(layout.to_uv(c), size)
 
 

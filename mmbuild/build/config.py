@@ -154,7 +154,16 @@ class UVOptions(_Section):
 
     Attributes
     ----------
-    projection : {"cylindrical", "spherical"}
+    projection : {"auto", "capsule", "cylindrical", "spherical"}
+        ``"capsule"``: the cylinder above the mouth, a hemisphere below it, so the surface
+        under the chin, which a cylinder sees end-on, gets its own pixels
+        (:mod:`mmbuild.uv.layout`). On ICT-FaceKit scans of 20 people it reaches face area
+        0.878 at 0.836 mm spread where the cylinder reaches 0.849 at 0.848 mm. ``"auto"``
+        (default): the capsule when every scan has its own landmarks, else the cylinder —
+        landmarks from a registration or functional maps do not anchor the flow, and under
+        the chin, which only the capsule shows, it drifted: 11 synthetic faces, one
+        landmarked, 0.926 mm (cylinder) against 1.155 (capsule); one synthetic person with
+        functional-map landmarks and feature matches 0.472 against 0.681 mm.
     size : int
         UV image size in pixels (square).
     cache_compression : {"zip", "none"}
@@ -163,7 +172,7 @@ class UVOptions(_Section):
     """
 
     _name = "uv"
-    projection: str = _opt("cylindrical", "choice", ("cylindrical", "spherical"))
+    projection: str = _opt("auto", "choice", ("auto", "capsule", "cylindrical", "spherical"))
     size: int = _opt(1024, "int", 32, 8192)
     cache_compression: str = _opt("zip", "choice", ("zip", "none"))
 
@@ -337,11 +346,21 @@ class TemplateOptions(_Section):
         jaw line (not under the chin); ``"face"``: the landmark hull extended up over the
         forehead.
     end_on : float
-        Beyond the landmark hull, surface whose normal's component along the cylinder's
-        axis averages more than this over the scans is left out (0.6: normals within 53°
-        of the axis, e.g. under the chin). There a UV pixel spans more surface and the
-        landmark warp only extrapolates: on ICT-FaceKit scans the spread under the chin
-        grew from 1.0 mm (``|n_y|`` < 0.3) to 2.0 (0.5–0.6), 3.2 (0.6–0.7) and 8 mm (> 0.7).
+        Beyond the landmark hull, surface whose normal's component along the direction the
+        UV image's ``v`` grows in (the cylinder's axis; the capsule's meridians below its
+        pivot) averages more than this over the scans is left out (0.6: normals within 53°
+        of it; with a cylinder, under the chin). There a UV pixel spans more surface and the
+        landmark warp only extrapolates: on ICT-FaceKit scans, cylinder unwrap, the spread
+        under the chin grew from 1.0 mm (``|n_y|`` < 0.3) to 2.0 (0.5–0.6), 3.2 (0.6–0.7) and
+        8 mm (> 0.7). Not used by the spherical projection.
+    below_jaw : float
+        With ``region = "all"``: below the jaw line, the template keeps only surface within
+        this distance (scan units, mm) of the nearest jaw landmark, measured on the group's
+        mean shape (1000: as far as ``end_on`` allows). Under the chin nothing anchors the
+        map and its spread grows with the distance from the jaw (capsule unwrap, ICT-FaceKit
+        scans of 20 people: 0.5 mm within 10 mm of a jaw landmark, 1.1 at 10-20, 2.0 at
+        20-30, 3.0 at 30-40 mm); 20 mm kept face area 0.878 at 0.836 mm (25: 0.903 at
+        0.874, but the expressions set then rose over 1.3 mm).
     mesh : str or None
         A template mesh file with landmarks to use instead of the regular UV grid: it is
         placed and unwrapped like a scan and moved onto the reference landmarks by a TPS.
@@ -352,6 +371,7 @@ class TemplateOptions(_Section):
     coverage: float = _opt(0.9, "float", 1e-6, 1.0)
     region: str = _opt("all", "choice", ("all", "shared", "face"))
     end_on: float = _opt(0.6, "float", 0.0, 1.0)
+    below_jaw: float = _opt(20.0, "float", 0.0, 1000.0)
     mesh: str | None = _opt(None, "str?")
 
 

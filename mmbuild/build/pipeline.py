@@ -8,6 +8,7 @@ and streams scans through the alignment so only one scan's images are in memory 
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import resource
 import time
@@ -75,9 +76,19 @@ class BuildResult:
     recomputed: list = field(default_factory=list)
 
 
+def resolve_projection(projection: str, *, all_landmarked: bool) -> str:
+    """The projection a build unwraps with: ``"auto"`` is the capsule when every scan has its
+    own landmarks, else the cylinder (see ``UVOptions.projection``); others stay."""
+    if projection != "auto":
+        return projection
+    return "capsule" if all_landmarked else "cylindrical"
+
+
 def reference_layout(projection: str) -> UVLayout:
     """The UV layout shared by every scan of a build: framed on the canonical 68 landmarks
-    placed as a scan would be (see :func:`mmbuild.uv.layout.auto_layout`)."""
+    placed as a scan would be (see :func:`mmbuild.uv.layout.auto_layout`); ``"auto"`` gives
+    the capsule's (the projection of a build whose scans all have landmarks)."""
+    projection = resolve_projection(projection, all_landmarked=True)
     from mmbuild.landmarks import canonical_68
 
     lm = canonical_68()
@@ -148,6 +159,11 @@ def build(scans, out, config: BuildConfig | None = None, *, attributes=None, pro
     timings = {}
     with _stage("correspond", timings):
         transferred, skip = correspond_stage(ctx, scan_list)
+    if cfg.uv.projection == "auto":
+        cfg = cfg.replace({"uv.projection": resolve_projection("auto", all_landmarked=not transferred)})
+        log.info("unwrap projection: %s (uv.projection = \"auto\": %s)", cfg.uv.projection,
+                 "every scan has its own landmarks" if not transferred else "some scans' landmarks are transferred")
+        ctx = dataclasses.replace(ctx, cfg=cfg, layout=reference_layout(cfg.uv.projection))
     with _stage("unwrap", timings):
         unwrapped = unwrap_stage(ctx, scan_list, transferred, skip)
     with _stage("align", timings):

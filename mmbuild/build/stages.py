@@ -28,7 +28,7 @@ from mmbuild.align.groupwise import (TPSFailure, align_scans, estimate_landmark_
 from mmbuild.align.warps import warp_image, warp_mask
 from mmbuild.build.cache import BuildLayout, hash_json, source_key
 from mmbuild.build.config import CACHE_VERSION, BuildConfig
-from mmbuild.build.template import face_region, template_from_mesh
+from mmbuild.build.template import face_region, jaw_distance, template_from_mesh
 from mmbuild.engine import LocalEngine
 from mmbuild.errors import SCAN_FAULTS, InputError, MmbuildError
 from mmbuild.io import save_json, save_npy, save_npz, save_text, write_failed
@@ -635,30 +635,55 @@ def template_stage(ctx: StageContext, alignment: Alignment) -> Template:
     """The template: a regular grid over the region enough aligned scans cover (or the
     user's template mesh moved onto the reference landmarks)."""
     cfg, size = ctx.cfg, ctx.size
-    end_on = cfg.template.region != "face" and cfg.uv.projection == "cylindrical"
+    end_on = cfg.template.region != "face" and cfg.uv.projection in ("cylindrical", "capsule")
     coverage, axial = ctx.engine.total(partial(_coverage_part, ctx.task, alignment.group, end_on), alignment.names,
                                        desc="template")
     covered = coverage >= cfg.template.coverage * len(alignment.scans)
     # beyond the landmarks, where the cylinder sees the surface end-on (under the chin, the
     # top of the head) a UV pixel spans millimetres of surface and nothing anchors the map
     facing = axial / np.maximum(coverage, 1) <= cfg.template.end_on if end_on else None
-    region = face_region(covered, alignment.ref_lm, cfg.template.region, facing=facing)
+    jaw_mm = None
+    if cfg.template.region == "all" and cfg.template.below_jaw < 1000:
+        # the group's mean shape from a few scans (its jaw distances need millimetres, not more)
+        xyz, n = ctx.engine.total(partial(_shape_part, ctx.task, alignment.group), alignment.names[:_SHAPE_SCANS],
+                                  desc="template: mean shape")
+        jaw_mm = jaw_distance(xyz / np.maximum(n, 1)[..., None], n > 0, alignment.ref_lm)
+    region = face_region(covered, alignment.ref_lm, cfg.template.region, facing=facing, jaw_distance=jaw_mm,
+                         below_jaw=cfg.template.below_jaw)
     if cfg.template.mesh:
         return template_from_mesh(cfg.template.mesh, ctx.layout, alignment.ref_lm, size)
     return grid_template(region, spacing=cfg.template.spacing, landmarks=alignment.ref_lm)
 
 
+#: scans whose warped shapes make the mean shape the template's jaw distances are measured on
+_SHAPE_SCANS = 8
+
+
 def _coverage_part(ctx: TaskContext, group: str, end_on: bool, name: str):
     """One scan's part of the template coverage: its warped mask ``(H, W)`` and, with
-    ``end_on``, how much its warped normals face the cylinder's axis (else 0)."""
+    ``end_on``, how much its warped normals face along the projection's ``v`` direction (the
+    cylinder's axis; the capsule's meridians below its pivot), else 0."""
     m = np.load(ctx.paths.alignment_map(name, group), allow_pickle=False)
     im = load_uv_parts(ctx.paths.uv_images(name), ("mask", "normal") if end_on else ("mask",))
     wm = warp_mask(im["mask"], m)
     axial = 0.0
     if end_on:
-        nrm = warp_image(im["normal"], m, mask=im["mask"])
-        axial = np.where(wm, np.abs(np.nan_to_num(nrm[:, :, 1])), 0.0)
+        nrm = np.nan_to_num(warp_image(im["normal"], m, mask=im["mask"]))
+        # the direction at the scan pixel each reference pixel comes from
+        along = (nrm * ctx.layout.meridian_at_pixels(m, ctx.size)).sum(-1) if ctx.layout.projection == "capsule" \
+            else nrm[:, :, 1]
+        axial = np.where(wm, np.abs(along), 0.0)
     return wm.astype(np.float64), axial
+
+
+def _shape_part(ctx: TaskContext, group: str, name: str):
+    """One scan's part of the group's mean shape: its warped placed surface points
+    ``(H, W, 3)`` (0 where it has none) and its warped mask ``(H, W)``."""
+    m = np.load(ctx.paths.alignment_map(name, group), allow_pickle=False)
+    im = load_uv_parts(ctx.paths.uv_images(name), ("mask", "shape"))
+    wm = warp_mask(im["mask"], m)
+    xyz = np.where(wm[..., None], np.nan_to_num(warp_image(im["shape"], m, mask=im["mask"])), 0.0)
+    return xyz.astype(np.float64), wm.astype(np.float64)
 
 
 # --------------------------------------------------------------------------------------

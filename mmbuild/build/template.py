@@ -11,7 +11,7 @@ from mmbuild.uv.layout import UVLayout
 from mmbuild.uv.placement import place
 from mmbuild.uv.resample import Template
 
-__all__ = ["face_region", "template_from_mesh"]
+__all__ = ["face_region", "template_from_mesh", "jaw_distance"]
 
 
 def template_from_mesh(path, layout: UVLayout, ref_lm: np.ndarray, size) -> Template:
@@ -35,14 +35,13 @@ def template_from_mesh(path, layout: UVLayout, ref_lm: np.ndarray, size) -> Temp
 
     from mmbuild.align.tps import fit_tps
     from mmbuild.io import load_mesh
-    from mmbuild.uv.layout import project
 
     mesh = load_mesh(path)
     if mesh.landmarks is None or mesh.landmarks.shape[0] != ref_lm.shape[0]:
         has = "none" if mesh.landmarks is None else mesh.landmarks.shape[0]
         raise InputError(path, f"a template needs {ref_lm.shape[0]} landmarks (a sidecar landmark file), it has {has}")
     pl = place(mesh, projection=layout.projection)
-    to_px = lambda x: layout.uv_to_pixel(layout.to_uv(project(pl.apply(x), layout.projection)), size)  # noqa: E731
+    to_px = lambda x: layout.uv_to_pixel(layout.to_uv(layout.project(pl.apply(x))), size)  # noqa: E731
     warp = fit_tps(to_px(mesh.landmarks), ref_lm)
     pixels = warp(to_px(mesh.vertices))
     _, lm_idx = cKDTree(mesh.vertices).query(mesh.landmarks)
@@ -51,10 +50,16 @@ def template_from_mesh(path, layout: UVLayout, ref_lm: np.ndarray, size) -> Temp
 
 
 def face_region(covered: np.ndarray, ref_lm: np.ndarray, crop: str = "face", *,
-                 facing: np.ndarray | None = None) -> np.ndarray:
+                facing: np.ndarray | None = None, jaw_distance: np.ndarray | None = None,
+                below_jaw: float = np.inf) -> np.ndarray:
     """The template region: reference pixels covered by enough scans, cropped by ``crop``
     (see ``TemplateOptions.region``; ``facing``: pixels whose surface faces the
-    cylinder's side), the largest connected piece with its holes filled where covered."""
+    cylinder's side), the largest connected piece with its holes filled where covered.
+
+    With ``crop="all"`` and a ``jaw_distance`` image ``(H, W)`` (each pixel's 3D distance
+    from the nearest jaw landmark), pixels below the jaw line farther than ``below_jaw``
+    from it are left out.
+    """
     from scipy import ndimage
     from scipy.spatial import ConvexHull
     from skimage.draw import polygon
@@ -76,13 +81,20 @@ def face_region(covered: np.ndarray, ref_lm: np.ndarray, crop: str = "face", *,
         # beyond the landmark hull: only surface facing the cylinder's side more than its
         # axis (a UV pixel end-on spans millimetres and nothing anchors the map there)
         region = covered & (inside | (True if facing is None else facing))
-    if crop == "shared":
-        # and not under the chin: below the jaw line the landmark TPS only extrapolates
-        # (there the spread measured 3-7 mm on ICT-FaceKit scans)
+    if crop == "shared" or (crop == "all" and jaw_distance is not None):
         jaw = lm[list(JAW)] if lm.shape[0] == N_LANDMARKS else lm[lm[:, 1] > np.percentile(lm[:, 1], 80)]
         jaw = jaw[np.argsort(jaw[:, 0])]
-        below_jaw = np.interp(np.arange(w), jaw[:, 0], jaw[:, 1]) + 0.04 * height
-        region &= np.arange(h)[:, None] <= below_jaw[None, :]
+        jaw_row = np.interp(np.arange(w), jaw[:, 0], jaw[:, 1])
+        if crop == "shared":
+            # not under the chin: below the jaw line the landmark TPS only extrapolates
+            # (there the spread measured 3-7 mm on ICT-FaceKit scans)
+            region &= np.arange(h)[:, None] <= (jaw_row + 0.04 * height)[None, :]
+        else:
+            # under the chin only so far from the jaw: the spread grows with that distance
+            jd = np.asarray(jaw_distance, dtype=np.float64)
+            if jd.shape != (h, w):
+                raise ValueError(f"jaw_distance must have shape {(h, w)}, got {jd.shape}")
+            region &= ~((np.arange(h)[:, None] > jaw_row[None, :]) & (jd > below_jaw))
     lab, k = ndimage.label(region)
     if k == 0:
         raise MmbuildError("no reference pixel is covered by enough scans to form a template "
@@ -90,3 +102,19 @@ def face_region(covered: np.ndarray, ref_lm: np.ndarray, crop: str = "face", *,
     sizes = np.bincount(lab.ravel())[1:]
     region = lab == (np.argmax(sizes) + 1)
     return ndimage.binary_fill_holes(region) & covered
+
+
+def jaw_distance(mean_xyz: np.ndarray, valid: np.ndarray, ref_lm: np.ndarray) -> np.ndarray:
+    """Per reference pixel, the 3D distance (scan units) of the group's mean surface point
+    from the nearest jaw landmark ``(H, W)`` (``inf`` where no scan covers it)."""
+    from scipy.spatial import cKDTree
+
+    from mmbuild.uv.resample import bilinear
+
+    lm = np.asarray(ref_lm, dtype=np.float64)
+    jaw_px = lm[list(JAW)] if lm.shape[0] == N_LANDMARKS else lm[lm[:, 1] > np.percentile(lm[:, 1], 80)]
+    jaw, ok = bilinear(mean_xyz.astype(np.float32), jaw_px, mask=valid)
+    out = np.full(valid.shape, np.inf)
+    if ok.any():
+        out[valid] = cKDTree(jaw[ok]).query(mean_xyz[valid])[0]
+    return out

@@ -233,7 +233,7 @@ def place(mesh: TexturedMesh, *, projection: str = "cylindrical", landmarks: np.
     Parameters
     ----------
     mesh : TexturedMesh
-    projection : {"cylindrical", "spherical"}
+    projection : {"cylindrical", "spherical", "capsule"}
     landmarks : (L, 3) float64, optional
         Overrides ``mesh.landmarks``. Fewer than 68 points skip the Procrustes step.
     orientation : {"auto", "procrustes", "keep", "pca"}
@@ -244,8 +244,8 @@ def place(mesh: TexturedMesh, *, projection: str = "cylindrical", landmarks: np.
     -------
     Placement
     """
-    if projection not in ("cylindrical", "spherical"):
-        raise ValueError(f"projection must be 'cylindrical' or 'spherical', got {projection!r}")
+    if projection not in ("cylindrical", "spherical", "capsule"):
+        raise ValueError(f"projection must be 'cylindrical', 'spherical' or 'capsule', got {projection!r}")
     lm = mesh.landmarks if landmarks is None else np.asarray(landmarks, dtype=np.float64)
     if lm is not None and (lm.ndim != 2 or lm.shape[1] != 3):
         raise InputError(mesh.source, f"landmarks must have shape (L, 3), got {lm.shape}")
@@ -260,7 +260,7 @@ def place(mesh: TexturedMesh, *, projection: str = "cylindrical", landmarks: np.
 
     if lm is not None and lm.shape[0] >= 4:
         p = lm @ R.T
-        if projection == "cylindrical":
+        if projection != "spherical":  # the capsule's axis is its cylinder's
             fit = fit_circle(p[:, [2, 0]])  # the z–x plane
             cz, cx = fit.center
             t = -np.array([cx, p[:, 1].mean(), cz])

@@ -78,7 +78,7 @@ class UVImages:
         return self.mask.shape
 
 
-def unwrap_scan(mesh: TexturedMesh, *, projection: str = "cylindrical", size=1024,
+def unwrap_scan(mesh: TexturedMesh, *, projection: str | None = None, size=1024,
                 layout: UVLayout | None = None, placement: Placement | None = None,
                 orientation: str = "auto", attributes: dict | None = None,
                 rasteriser: UVRasteriser | None = None) -> UVImages:
@@ -87,7 +87,8 @@ def unwrap_scan(mesh: TexturedMesh, *, projection: str = "cylindrical", size=102
     Parameters
     ----------
     mesh : TexturedMesh
-    projection : {"cylindrical", "spherical"}
+    projection : {"cylindrical", "spherical", "capsule"}, optional
+        Default: the ``layout``'s, else the placement's, else ``"cylindrical"``.
     size : int or (int, int)
         Output image size ``S`` or ``(H, W)``.
     layout : UVLayout, optional
@@ -106,6 +107,9 @@ def unwrap_scan(mesh: TexturedMesh, *, projection: str = "cylindrical", size=102
     -------
     UVImages
     """
+    if projection is None:
+        projection = layout.projection if layout is not None else \
+            placement.projection if placement is not None else "cylindrical"
     if placement is None:
         placement = place(mesh, projection=projection, orientation=orientation)
     elif placement.projection != projection:

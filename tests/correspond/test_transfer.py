@@ -1,5 +1,7 @@
 """Functional-map landmarks for unlandmarked scans, and the build that uses them."""
 
+import json
+
 import numpy as np
 import pytest
 
@@ -90,6 +92,9 @@ def test_build_with_one_landmarked_reference(tmp_path, gl_rasteriser):
         res = build(scans, tmp_path / f"u{unl}", cfg, attributes=truth, rasteriser=gl_rasteriser)
         assert len(res.names) == len(faces) and not res.failed
         out[unl] = _gt_error(res)
+        # uv.projection = "auto": the capsule only when every scan has its own landmarks
+        with np.load(tmp_path / f"u{unl}" / "template.npz", allow_pickle=False) as z:
+            assert json.loads(str(z["layout"]))["projection"] == ("cylindrical" if unl else "capsule")
     print(f"\nbuild, landmarked: {out[False].mean:.3f} mm; 1 landmarked + {len(faces) - 1} registered: "
           f"{out[True].mean:.3f} mm (ratio {out[True].mean / out[False].mean:.2f})")
     # measured 0.928 vs 0.687 mm (1.35x) with the default registration (functional maps: 0.926 vs

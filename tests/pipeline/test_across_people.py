@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from mmbuild.build import BuildConfig, reference_layout
-from mmbuild.build.template import face_region
+from mmbuild.build.template import face_region, jaw_distance
 from mmbuild.errors import InputError
 
 
@@ -44,6 +44,30 @@ def test_template_regions_are_nested_and_keep_out_what_they_say():
     mouth = lm[60:68].mean(0).astype(int)
     c2[mouth[1] - 3: mouth[1] + 3, mouth[0] - 8: mouth[0] + 8] = False
     assert not face_region(c2, lm, "shared", facing=facing)[mouth[1], mouth[0]]
+
+
+def test_the_region_under_the_chin_stops_at_a_distance_from_the_jaw():
+    size = 256
+    lm = _reference_landmarks(size)
+    covered = np.ones((size, size), bool)
+    # a known surface: the image plane itself, 1 unit per pixel (distance = pixel distance)
+    ys, xs = np.mgrid[0:size, 0:size].astype(np.float64)
+    xyz = np.stack([xs, ys, np.zeros_like(xs)], -1)
+    jd = jaw_distance(xyz, covered, lm)
+    jaw = lm[:17]
+    want = np.sqrt(((xyz[..., None, :2] - jaw[None, None]) ** 2).sum(-1)).min(-1)
+    assert np.allclose(jd, want, atol=1e-3)
+    full = face_region(covered, lm, "all")
+    cut = face_region(covered, lm, "all", jaw_distance=jd, below_jaw=12.0)
+    assert (cut <= full).all()
+    order = np.argsort(jaw[:, 0])
+    below = np.arange(size)[:, None] > np.interp(np.arange(size), jaw[order, 0], jaw[order, 1])[None, :]
+    gone = full & ~cut
+    assert gone.any() and (below & (jd > 12.0))[gone].all()  # only far below the jaw is dropped
+    assert (cut & below & (jd <= 12.0)).any()  # what lies near it stays
+    assert (cut & below).sum() < (full & below).sum()
+    with pytest.raises(ValueError, match="jaw_distance"):
+        face_region(covered, lm, "all", jaw_distance=jd[:10], below_jaw=12.0)
 
 
 @pytest.mark.parametrize("option, value", [("template.region", "head"), ("align.landmark_noise", "on"),

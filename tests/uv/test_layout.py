@@ -1,8 +1,8 @@
 import numpy as np
 import pytest
 
-from meshes import cylinder, uv_sphere
-from mmbuild.uv.layout import UVLayout, auto_layout, project, unwrap
+from meshes import capsule, cylinder, uv_sphere
+from mmbuild.uv.layout import UVLayout, auto_layout, meridian_direction, project, unwrap
 
 
 def test_cylindrical_projection_is_analytic():
@@ -24,6 +24,69 @@ def test_spherical_projection_is_analytic():
     assert np.allclose(c[:, 0], ph, atol=1e-12)
     assert np.allclose(c[:, 1], el, atol=1e-12)
     assert np.allclose(c[:, 2], 30.0, atol=1e-12)
+
+
+def test_capsule_projection_is_analytic():
+    v, f, th, h = capsule(radius=40.0, height=50.0)
+    c = project(v, "capsule", pivot=(0.0, 40.0))
+    assert np.allclose(c[:, 0], th, atol=1e-12)
+    assert np.allclose(c[:, 1], h, atol=1e-9)
+    assert np.allclose(c[:, 2], 40.0, atol=1e-9)  # distance from the axis above, the pivot below
+    # above the pivot it is the cylinder
+    up = v[:, 1] >= 0
+    assert np.allclose(c[up], project(v[up], "cylindrical"), atol=1e-12)
+    # one point worked by hand: 10 below a pivot at height 5 with R = 20, 10 from the axis
+    p = np.array([[10.0, -5.0, 0.0]])
+    got = project(p, "capsule", pivot=(5.0, 20.0))[0]
+    assert np.allclose(got, [np.pi / 2, 5.0 - 20.0 * np.pi / 4, np.hypot(10.0, 10.0)], atol=1e-12)
+    # a flat disc under the pivot (under a chin): one cylinder height, spread capsule heights
+    r = np.linspace(5.0, 60.0, 12)
+    disc = np.stack([np.zeros_like(r), np.full_like(r, -30.0), r], 1)
+    assert np.ptp(project(disc, "cylindrical")[:, 1]) == 0.0
+    hc = project(disc, "capsule", pivot=(0.0, 50.0))[:, 1]
+    assert (np.diff(hc) > 0).all() and np.ptp(hc) > 30.0
+    # continuous across the pivot height
+    eps = np.array([[0.0, 1e-9, 50.0], [0.0, -1e-9, 50.0]])
+    assert abs(np.diff(project(eps, "capsule", pivot=(0.0, 50.0))[:, 1])[0]) < 1e-8
+
+
+def test_meridian_direction_is_where_the_height_grows():
+    rng = np.random.default_rng(3)
+    p = np.stack([rng.uniform(-50, 50, 200), rng.uniform(-80, 60, 200), rng.uniform(-50, 50, 200)], 1)
+    pivot = (10.0, 45.0)
+    d = meridian_direction(p, "capsule", pivot=pivot)
+    assert np.allclose(np.linalg.norm(d, axis=1), 1.0)
+    eps = 1e-5
+    c0, c1 = project(p, "capsule", pivot=pivot), project(p + eps * d, "capsule", pivot=pivot)
+    assert np.allclose(c1[:, 0], c0[:, 0], atol=1e-8)  # the angle stays
+    assert np.allclose(c1[:, 2], c0[:, 2], atol=1e-8)  # on the cylinder / sphere through the point
+    assert ((c1[:, 1] - c0[:, 1]) > 0).all()
+    assert np.allclose(meridian_direction(p, "cylindrical"), [0.0, 1.0, 0.0])
+    # a pixel alone gives it (its row is the angle below the pivot)
+    lay = UVLayout("capsule", (-np.pi, np.pi), (-150.0, 80.0), pivot)
+    px = lay.uv_to_pixel(lay.to_uv(lay.project(p)), (300, 400))
+    assert np.allclose(lay.meridian_at_pixels(px.reshape(10, 20, 2), (300, 400)).reshape(-1, 3), d, atol=1e-12)
+
+
+def test_capsule_layout_carries_its_pivot():
+    lay = UVLayout("capsule", (-1, 1), (-100, 80), (-20.0, 60.0))
+    assert UVLayout.from_dict(lay.to_dict()) == lay
+    assert "pivot" not in UVLayout("cylindrical", (-1, 1), (0, 1)).to_dict()
+    with pytest.raises(ValueError, match="pivot"):
+        UVLayout("capsule", (-1, 1), (0, 1))
+    with pytest.raises(ValueError, match="pivot"):
+        UVLayout("cylindrical", (-1, 1), (0, 1), (0.0, 1.0))
+    with pytest.raises(ValueError, match="positive radius"):
+        UVLayout("capsule", (-1, 1), (0, 1), (0.0, -1.0))
+    # framed on 68 landmarks: the pivot at the mouth's height, R their median axis distance
+    rng = np.random.default_rng(0)
+    th = rng.uniform(-1.0, 1.0, 68)
+    y = rng.uniform(-60, 40, 68)
+    lm = np.stack([90.0 * np.sin(th), y, 90.0 * np.cos(th)], 1)
+    auto = auto_layout(lm, "capsule", landmarks=lm)
+    assert np.allclose(auto.pivot, (y[48:68].mean(), 90.0))
+    uv = auto.to_uv(auto.project(lm))
+    assert (uv > 0.02).all() and (uv < 0.98).all()
 
 
 def test_pixel_uv_round_trip_and_orientation():

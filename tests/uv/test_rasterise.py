@@ -2,7 +2,7 @@ import cv2
 import numpy as np
 import pytest
 
-from meshes import cylinder, uv_sphere
+from meshes import capsule, cylinder, uv_sphere
 from mmbuild.uv.layout import UVLayout, project, unwrap
 from mmbuild.uv.rasterise import create_context, interpolate, load_shader, sample_texture
 from oracles import rasterise_reference
@@ -58,11 +58,14 @@ def _sample(img, px):
     return cv2.remap(np.nan_to_num(img).astype(np.float32), x, y, cv2.INTER_LINEAR).reshape(len(px), -1)
 
 
-@pytest.mark.parametrize("kind", ["cylindrical", "spherical"])
+@pytest.mark.parametrize("kind", ["cylindrical", "spherical", "capsule"])
 def test_xyz_image_returns_vertices(gl_rasteriser, kind):
     if kind == "cylindrical":
         v, f, _, _ = cylinder(radius=50, height=120, n_theta=128, n_y=48)
         lay = UVLayout(kind, (-np.pi, np.pi), (-61, 61))
+    elif kind == "capsule":
+        v, f, _, h = capsule(radius=50, height=60, n_theta=128, n_s=64)
+        lay = UVLayout(kind, (-np.pi, np.pi), (h.min() - 1, h.max() + 1), (0.0, 50.0))
     else:
         v, f, _, _ = uv_sphere(radius=50, n_phi=128, n_el=64)
         lay = UVLayout(kind, (-np.pi, np.pi), (-np.pi / 2, np.pi / 2))
@@ -71,7 +74,7 @@ def test_xyz_image_returns_vertices(gl_rasteriser, kind):
     r = gl_rasteriser.rasterise(soup, size)
     xyz = interpolate(r, f, v)
     assert np.isnan(xyz[~r.mask]).all() and np.isfinite(xyz[r.mask]).all()
-    px = lay.uv_to_pixel(lay.to_uv(project(v, kind)), size)
+    px = lay.uv_to_pixel(lay.to_uv(lay.project(v)), size)
     # bilinear sampling needs its 4 neighbour pixels covered: skip the seam and the open borders
     x0, y0 = np.floor(px[:, 0]).astype(int), np.floor(px[:, 1]).astype(int)
     inside = (x0 >= 0) & (y0 >= 0) & (x0 < size[1] - 1) & (y0 < size[0] - 1)
