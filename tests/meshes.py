@@ -3,6 +3,22 @@
 import numpy as np
 
 
+def _ring_faces(n_rows, n_cols, *, closed=True):
+    """Triangles of a grid of ``n_rows`` rings of ``n_cols`` vertices around the y axis
+    (row-major, rows bottom to top; ``closed``: the last column joins the first), facing
+    outwards."""
+    idx = np.arange(n_rows * n_cols).reshape(n_rows, n_cols)
+    faces = []
+    for j in range(n_cols if closed else n_cols - 1):
+        j1 = (j + 1) % n_cols
+        a, b = idx[:-1, j], idx[:-1, j1]
+        c, d = idx[1:, j], idx[1:, j1]
+        # counter-clockwise seen from outside: the angle grows to the right, up the rows
+        faces.append(np.stack([a, b, d], 1))
+        faces.append(np.stack([a, d, c], 1))
+    return np.concatenate(faces).astype(np.int64)
+
+
 def cylinder(radius=50.0, height=120.0, n_theta=96, n_y=40, *, closed=True, theta_range=None):
     """A cylinder around the y axis, vertices at (r sin θ, y, r cos θ), faces facing outwards.
 
@@ -16,31 +32,7 @@ def cylinder(radius=50.0, height=120.0, n_theta=96, n_y=40, *, closed=True, thet
     ys = np.linspace(-height / 2, height / 2, n_y)
     T, Y = np.meshgrid(th, ys)  # (n_y, n_theta)
     v = np.stack([radius * np.sin(T), Y, radius * np.cos(T)], axis=-1).reshape(-1, 3)
-    idx = np.arange(n_y * n_theta).reshape(n_y, n_theta)
-    cols = n_theta if closed else n_theta - 1
-    faces = []
-    for j in range(cols):
-        j1 = (j + 1) % n_theta
-        a, b = idx[:-1, j], idx[:-1, j1]
-        c, d = idx[1:, j], idx[1:, j1]
-        # counter-clockwise seen from outside: theta grows to the right, y up
-        faces.append(np.stack([a, b, d], 1))
-        faces.append(np.stack([a, d, c], 1))
-    return v, np.concatenate(faces).astype(np.int64), T.ravel(), Y.ravel()
-
-
-def _ring_faces(n_rows, n_cols):
-    """Triangles of a grid of ``n_rows`` rings of ``n_cols`` vertices closed around the y
-    axis (row-major, rows bottom to top), facing outwards."""
-    idx = np.arange(n_rows * n_cols).reshape(n_rows, n_cols)
-    faces = []
-    for j in range(n_cols):
-        j1 = (j + 1) % n_cols
-        a, b = idx[:-1, j], idx[:-1, j1]
-        c, d = idx[1:, j], idx[1:, j1]
-        faces.append(np.stack([a, b, d], 1))
-        faces.append(np.stack([a, d, c], 1))
-    return np.concatenate(faces).astype(np.int64)
+    return v, _ring_faces(n_y, n_theta, closed=closed), T.ravel(), Y.ravel()
 
 
 def capsule(radius=50.0, height=60.0, n_theta=96, n_s=60):

@@ -643,7 +643,7 @@ def template_stage(ctx: StageContext, alignment: Alignment) -> Template:
     # top of the head) a UV pixel spans millimetres of surface and nothing anchors the map
     facing = axial / np.maximum(coverage, 1) <= cfg.template.end_on if end_on else None
     jaw_mm = None
-    if cfg.template.region == "all" and cfg.template.below_jaw < 1000:
+    if cfg.template.region == "all" and cfg.template.below_jaw < 1000 and not cfg.template.mesh:
         # the group's mean shape from a few scans (its jaw distances need millimetres, not more)
         xyz, n = ctx.engine.total(partial(_shape_part, ctx.task, alignment.group), alignment.names[:_SHAPE_SCANS],
                                   desc="template: mean shape")

@@ -82,7 +82,7 @@ def face_region(covered: np.ndarray, ref_lm: np.ndarray, crop: str = "face", *,
         # axis (a UV pixel end-on spans millimetres and nothing anchors the map there)
         region = covered & (inside | (True if facing is None else facing))
     if crop == "shared" or (crop == "all" and jaw_distance is not None):
-        jaw = lm[list(JAW)] if lm.shape[0] == N_LANDMARKS else lm[lm[:, 1] > np.percentile(lm[:, 1], 80)]
+        jaw = _jaw_points(lm)
         jaw = jaw[np.argsort(jaw[:, 0])]
         jaw_row = np.interp(np.arange(w), jaw[:, 0], jaw[:, 1])
         if crop == "shared":
@@ -111,10 +111,14 @@ def jaw_distance(mean_xyz: np.ndarray, valid: np.ndarray, ref_lm: np.ndarray) ->
 
     from mmbuild.uv.resample import bilinear
 
-    lm = np.asarray(ref_lm, dtype=np.float64)
-    jaw_px = lm[list(JAW)] if lm.shape[0] == N_LANDMARKS else lm[lm[:, 1] > np.percentile(lm[:, 1], 80)]
-    jaw, ok = bilinear(mean_xyz.astype(np.float32), jaw_px, mask=valid)
+    jaw, ok = bilinear(mean_xyz.astype(np.float32), _jaw_points(np.asarray(ref_lm, dtype=np.float64)), mask=valid)
     out = np.full(valid.shape, np.inf)
     if ok.any():
         out[valid] = cKDTree(jaw[ok]).query(mean_xyz[valid])[0]
     return out
+
+
+def _jaw_points(lm: np.ndarray) -> np.ndarray:
+    """The jaw contour's landmark pixels ``(k, 2)``: iBUG 0-16, or with another landmark set
+    the lowest fifth (the largest rows)."""
+    return lm[list(JAW)] if lm.shape[0] == N_LANDMARKS else lm[lm[:, 1] > np.percentile(lm[:, 1], 80)]
