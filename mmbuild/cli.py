@@ -580,7 +580,8 @@ def build_parser() -> argparse.ArgumentParser:
     bd.add_argument("--allow-outside-paths", dest="allow_outside_paths", action="store_true", default=None,
                     help="follow texture/material paths that leave a scan's folder")
     bd.add_argument("--workers", type=_positive_int(1, 4096), default=None,
-                    help="single-threaded worker processes of a local Dask cluster (default: the machine's cores; "
+                    help="single-threaded worker processes of a local Dask cluster (default: the machine's cores, "
+                         "or this process on 2 cores or fewer; "
                          "1: in this process)")
     bd.add_argument("--scheduler", default=None, metavar="tcp://HOST:PORT",
                     help="run on an existing Dask cluster (its workers must see the scans and OUT)")

@@ -179,6 +179,12 @@ def _single_threaded_plugin():
     return SingleThreaded()
 
 
+#: Up to this many cores one process is the faster default: its OpenCV, OpenImageIO, BLAS and
+#: llvmpipe threads already use them, and separate worker processes only add their overhead
+#: (100 scans on 2 cores: 390 s in one process, 474 s with two workers).
+IN_PROCESS_CORES = 2
+
+
 def start_engine(*, workers: int | None = None, scheduler: str | None = None,
                  progress: Callable | None = None):
     """An engine for ``workers`` single-threaded local worker processes, an existing cluster
@@ -187,7 +193,8 @@ def start_engine(*, workers: int | None = None, scheduler: str | None = None,
     Parameters
     ----------
     workers : int, optional
-        Default: the number of cores. 1: :class:`LocalEngine`.
+        Default: the number of cores, or 1 on a machine of at most :data:`IN_PROCESS_CORES`
+        cores. 1: :class:`LocalEngine`.
     scheduler : str, optional
         Address of a running Dask scheduler (its workers must see the scans and the output
         folder).
@@ -196,7 +203,8 @@ def start_engine(*, workers: int | None = None, scheduler: str | None = None,
     import os
 
     if scheduler is None:
-        n = int(workers) if workers is not None else (os.cpu_count() or 1)
+        cores = os.cpu_count() or 1
+        n = int(workers) if workers is not None else (cores if cores > IN_PROCESS_CORES else 1)
         if n < 1:
             raise InputError("workers", f"must be at least 1, got {workers}")
         if n == 1:

@@ -81,12 +81,12 @@ variational refinement, so it is not offered.
 
 from __future__ import annotations
 
+import functools
 import logging
 
 import cv2
 import numpy as np
 import scipy.sparse as sp
-import scipy.sparse.linalg as spla
 
 from mmbuild.align.warps import coarse_axis, identity_map, upsample_coarse, warp_image, warp_mask
 from mmbuild.errors import InputError
@@ -286,19 +286,29 @@ def _thin_plate_fit(values: np.ndarray, weights: np.ndarray, *, stride: int, len
         c1 = cells_y(tyf[..., None] * rb)
         B[0:ncy, b:b + ncx] += c_all - c1
         B[1:1 + ncy, b:b + ncx] += c1
+    # The system in LAPACK's upper banded form: ab[u - d, j] = A[j - d, j] for the offsets
+    # 0 <= d <= u (u = two grid rows, the reach of the bending's second differences).
+    u, bend = _bending_band(nx, ny, stride)
+    n = nx * ny
+    ab = bend * float(length) ** 4  # a new array
+    ab[u] += (float(length) / float(decay)) ** 4 * stride**2  # the ridge
     cy, cx = np.meshgrid(np.arange(ncy), np.arange(ncx), indexing="ij")
-    rows, cols, data = [], [], []
     for a in (0, 1):
         for b in (0, 1):
             for a2 in (0, 1):
                 for b2 in (0, 1):
-                    rows.append(((cy + a) * nx + cx + b).ravel())
-                    cols.append(((cy + a2) * nx + cx + b2).ravel())
-                    data.append(S[(min(a, a2), max(a, a2)), (min(b, b2), max(b, b2))].ravel())
-    n = nx * ny
-    M = sp.coo_matrix((np.concatenate(data), (np.concatenate(rows), np.concatenate(cols))),
-                      shape=(n, n))
+                    off = (a2 - a) * nx + (b2 - b)
+                    if off >= 0:  # cells are distinct, so no index repeats within one term
+                        i = ((cy + a) * nx + cx + b).ravel()
+                        ab[u - off, i + off] += S[(min(a, a2), max(a, a2)), (min(b, b2), max(b, b2))].ravel()
+    U = _solve_spd_banded(ab, B.reshape(n, C))
+    return upsample_coarse(U.reshape(ny, nx, C), (H, W), stride)
 
+
+@functools.lru_cache(maxsize=16)
+def _bending_band(nx: int, ny: int, stride: int) -> tuple[int, np.ndarray]:
+    """The thin-plate bending matrix of an ``ny x nx`` node grid in upper banded form
+    ``(u + 1, nx ny)``, computed once per grid (read-only)."""
     def second(m: int):
         return sp.diags([np.ones(m - 2), -2 * np.ones(m - 2), np.ones(m - 2)], [0, 1, 2],
                         shape=(m - 2, m))
@@ -311,12 +321,31 @@ def _thin_plate_fit(values: np.ndarray, weights: np.ndarray, *, stride: int, len
     dxx = sp.kron(sp.identity(ny), second(nx))
     dyy = sp.kron(second(ny), sp.identity(nx))
     dxy = sp.kron(first(ny), first(nx))
-    R = (dxx.T @ dxx + 2.0 * (dxy.T @ dxy) + dyy.T @ dyy) / stride**2
-    ridge = (float(length) / float(decay)) ** 4 * stride**2
-    A = (M + float(length) ** 4 * R + ridge * sp.identity(n)).tocsc()
-    U = spla.splu(A, permc_spec="MMD_AT_PLUS_A",
-                  options={"SymmetricMode": True}).solve(B.reshape(n, C))
-    return upsample_coarse(U.reshape(ny, nx, C), (H, W), stride)
+    R = sp.dia_matrix((dxx.T @ dxx + 2.0 * (dxy.T @ dxy) + dyy.T @ dyy) / stride**2)
+    upper = R.offsets >= 0
+    u = max(nx + 1, int(R.offsets[upper].max()) if upper.any() else 0)
+    band = np.zeros((u + 1, nx * ny))
+    for off, row in zip(R.offsets[upper], R.data[upper]):
+        band[u - off] += row  # scipy's DIA row k holds R[j - offset_k, j] at column j
+    band.setflags(write=False)
+    return u, band
+
+
+def _solve_spd_banded(ab: np.ndarray, B: np.ndarray) -> np.ndarray:
+    """``A⁻¹ B`` for a symmetric positive-definite ``A`` given in upper banded form ``ab``:
+    banded Cholesky (faster here than a sparse LU of the same grid); banded LU where rounding
+    leaves ``A`` not quite positive definite."""
+    import scipy.linalg as sla
+
+    try:
+        return sla.solveh_banded(ab, B, check_finite=False)
+    except np.linalg.LinAlgError:
+        u, n = ab.shape[0] - 1, ab.shape[1]
+        full = np.zeros((2 * u + 1, n))
+        full[:u + 1] = ab
+        for d in range(1, u + 1):
+            full[u + d, :n - d] = ab[u - d, d:]
+        return sla.solve_banded((u, u), full, B, check_finite=False)
 
 
 # --- estimation ----------------------------------------------------------------------------------

@@ -410,8 +410,7 @@ def _warped_sum(load, get_map, i):
     0 elsewhere) and its warped mask."""
     feat, mask = load(i)
     warped, wmask = warp_with_map(feat, mask, get_map(i))
-    acc = np.zeros(warped.shape, np.float64)
-    acc[wmask] += warped[wmask]
+    acc = np.where(wmask[..., None] if warped.ndim == 3 else wmask, warped, 0.0).astype(np.float64)
     return acc, wmask.astype(np.float64)
 
 
@@ -429,14 +428,16 @@ def _flow_scan(load, get_map, put_map, ref, ref_mask, scale, flow_kwargs, anchor
     if not both.any():
         log.warning("scan %d does not overlap the reference; its map is unchanged", i)
         return None
-    res = float(np.abs(warped[both] - ref[both]).mean()) * both.sum()
+    n_both = int(both.sum())
+    diff = np.abs(np.where(both[..., None] if warped.ndim == 3 else both, warped - ref, 0.0))
+    res = float(diff.sum()) / (warped.shape[2] if warped.ndim == 3 else 1)  # the mean over channels, summed
     flow = _flow_at_scale(ref, warped, ref_mask, wmask, scale, flow_kwargs)
     new = compose_maps(m, flow)
     if anchors is not None and anchors[2][i]:
         new = anchor_map(new, anchors[0], anchors[1][i], strength=float(anchors[3]) if len(anchors) > 3 else 1.0)
     put_map(i, new)
-    mag = np.linalg.norm(flow, axis=2)[both]
-    return res, float(mag.sum()), int(both.sum())
+    mag = np.where(both, np.hypot(flow[..., 0], flow[..., 1]), 0.0)
+    return res, float(mag.sum()), n_both
 
 
 def _flow_at_scale(ref, src, ref_mask, src_mask, scale, flow_kwargs):

@@ -411,6 +411,10 @@ def _section_field(name):
     return field(default_factory=SECTIONS[name])
 
 
+#: the correspond modes that make functional maps (``align.feature_matches`` needs them)
+_MAP_MODES = ("pairwise", "groupwise", "gmds")
+
+
 @dataclass(frozen=True)
 class BuildConfig:
     """Every option of a build, one section per stage.
@@ -447,6 +451,10 @@ class BuildConfig:
             if not isinstance(getattr(self, name), cls):
                 raise InputError(name, f"must be a {cls.__name__}, got {type(getattr(self, name)).__name__} "
                                        f"(use BuildConfig.from_dict for plain mappings)")
+        if self.align.feature_matches and self.correspond.mode not in _MAP_MODES:
+            raise InputError("align.feature_matches", f"needs functional maps: correspond.mode = "
+                                                      f"{' or '.join(map(repr, _MAP_MODES))}, not "
+                                                      f"{self.correspond.mode!r}")
 
     @classmethod
     def from_dict(cls, d: dict, *, source: str = "configuration") -> "BuildConfig":

@@ -21,7 +21,8 @@ import numpy as np
 from mmbuild.build.cache import BuildLayout, remove_stale_temporaries
 from mmbuild.build.config import BuildConfig
 from mmbuild.build.stages import (FaultLog, StageContext, align_stage, correspond_stage, export_stage, model_stage,
-                                  resample_stage, resolve_scans, slide_stage, template_stage, unwrap_stage)
+                                  resample_stage, resolve_scans, slide_stage, template_stage)
+from mmbuild.build.unwrapping import unwrap_stage
 from mmbuild.errors import MmbuildError
 from mmbuild.io import save_json, save_text
 from mmbuild.mesh import TexturedMesh

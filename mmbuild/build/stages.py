@@ -10,11 +10,10 @@ from the cache (:class:`~mmbuild.build.cache.BuildLayout`).
 from __future__ import annotations
 
 import dataclasses
-import hashlib
+import functools
 import json
 import logging
 import os
-import shutil
 from dataclasses import dataclass, field
 from functools import partial
 from pathlib import Path
@@ -22,7 +21,7 @@ from typing import Callable
 
 import numpy as np
 
-from mmbuild.align.groupwise import (TPSFailure, align_scans, estimate_landmark_noise, flow_feature, landmark_pixels,
+from mmbuild.align.groupwise import (TPSFailure, align_scans, estimate_landmark_noise, flow_feature,
                                      pairwise_texture_agreement, pixels_per_mm, reference_landmarks, same_skin_groups,
                                      texture_agreement)
 from mmbuild.align.warps import warp_image, warp_mask
@@ -37,10 +36,10 @@ from mmbuild.io.scans import ScanSource, has_landmarks, load_source, source_labe
 from mmbuild.mesh import TexturedMesh
 from mmbuild.uv.layout import UVLayout
 from mmbuild.uv.resample import Template, bilinear, grid_template, resample
-from mmbuild.uv.scan import load_uv_images, load_uv_parts, save_uv_images, unwrap_scan
+from mmbuild.uv.scan import load_uv_images, load_uv_parts, unwrap_scan
 
-__all__ = ["Scan", "FaultLog", "StageContext", "Unwrapped", "Alignment", "Resampled",
-           "resolve_scans", "correspond_stage", "unwrap_one", "unwrap_stage", "align_stage", "template_stage",
+__all__ = ["Scan", "FaultLog", "StageContext", "Alignment", "Resampled",
+           "resolve_scans", "correspond_stage", "align_stage", "template_stage",
            "slide_stage", "resample_one", "resample_stage", "scan_subjects", "model_stage", "export_stage"]
 
 log = logging.getLogger(__name__)
@@ -127,26 +126,6 @@ class StageContext(TaskContext):
     @property
     def in_process(self) -> bool:
         return isinstance(self.engine, LocalEngine)
-
-
-class _OneScanImages:
-    """UV images of one scan at a time, loaded from the cache on demand (a copy sent to a
-    worker starts empty)."""
-
-    def __init__(self, paths: BuildLayout):
-        self._paths, self._name, self._images = paths, None, None
-
-    def __getstate__(self):
-        return {"_paths": self._paths, "_name": None, "_images": None}
-
-    def __call__(self, name: str):
-        if name != self._name:
-            self._images = None  # one scan in memory at a time
-            self._images, self._name = load_uv_images(self._paths.uv_images(name)), name
-        return self._images
-
-    def clear(self) -> None:
-        self._name, self._images = None, None
 
 
 def resolve_scans(scans, attributes=None) -> list[Scan]:
@@ -286,108 +265,6 @@ def correspond_stage(ctx: StageContext, scans: list[Scan]) -> tuple[dict, set]:
 
 
 # --------------------------------------------------------------------------------------
-# stage 1: unwrap
-# --------------------------------------------------------------------------------------
-
-@dataclass(frozen=True, eq=False)
-class Unwrapped:
-    """A scan's cached UV images: the cache key, its landmarks in reference pixels ``(L, 2)``,
-    and whether this run (re)made them."""
-
-    scan: Scan
-    key: str
-    landmark_px: np.ndarray
-    recomputed: bool
-
-
-def unwrap_one(ctx: TaskContext, scan: Scan, transferred: np.ndarray | None, rasteriser) -> Unwrapped:
-    """Place, unwrap and rasterise one scan into its cache folder (skipped when the cache is
-    valid). ``transferred``: its ``(L, 3)`` functional-map landmarks, or ``None``;
-    ``rasteriser()`` returns the rasteriser to use."""
-    cfg, paths = ctx.cfg, ctx.paths
-    folder = paths.scan(scan.name)
-    key = hash_json({"src": source_key(scan.source), "cfg": cfg.unwrap_key(),
-                     "lm": None if transferred is None else hashlib.sha256(transferred.tobytes()).hexdigest(),
-                     "attrs": sorted((scan.attributes or {}).keys()),
-                     "curv": "curvature" in cfg.flow.channels})
-    key_file = paths.unwrap_key(scan.name)
-    cached = (key_file.exists() and key_file.read_text() == key and paths.uv_images(scan.name).exists()
-              and paths.landmark_pixels(scan.name).exists())
-    if not cached:
-        mesh = _landmarked_scan(scan, cfg, transferred)
-        attrs = dict(scan.attributes or {})
-        if "curvature" in cfg.flow.channels:
-            from mmbuild.geometry.curvature import curvatures
-
-            attrs["_mean_curvature"] = curvatures(mesh.vertices, mesh.faces).mean
-        images = unwrap_scan(mesh.replace(name="uv"), projection=cfg.uv.projection, size=ctx.size,
-                             layout=ctx.layout, attributes=attrs, rasteriser=rasteriser())
-        if images.texture is None:
-            raise InputError(mesh.source, "has neither a texture nor vertex colours")
-        if folder.exists():
-            shutil.rmtree(folder)
-        folder.mkdir(parents=True)
-        save_uv_images(folder, images, compression=cfg.uv.cache_compression, preview=False)
-        px = landmark_pixels(images.placement.apply(mesh.landmarks), ctx.layout, ctx.size)
-        save_npy(paths.landmark_pixels(scan.name), px)
-        save_text(key_file, key)
-    px = np.load(paths.landmark_pixels(scan.name), allow_pickle=False)
-    return Unwrapped(scan, key, px, not cached)
-
-
-def unwrap_stage(ctx: StageContext, scans: list[Scan], transferred: dict, skip: set) -> list[Unwrapped]:
-    """:func:`unwrap_one` for every scan not in ``skip`` (a task per scan). In this process a
-    rasteriser is made on first use when the context has none (a fully cached re-run needs
-    none); on a cluster each worker process keeps one."""
-    from mmbuild.uv.rasterise import UVRasteriser
-
-    made = []
-
-    def rasteriser():
-        if ctx.rasteriser is not None:
-            return ctx.rasteriser
-        if not made:
-            made.append(UVRasteriser())
-        return made[0]
-
-    todo = [(s, transferred.get(s.name)) for s in scans if s.name not in skip]  # skipped: already recorded
-    try:
-        step = partial(_unwrap_task, ctx.task, rasteriser if ctx.in_process else _process_rasteriser)
-        outcomes = ctx.engine.try_map(step, todo, desc="unwrap")
-    finally:
-        for r in made:
-            r.release()
-    done = []
-    for (s, _), out in zip(todo, outcomes):
-        if out.ok:
-            done.append(out.value)
-        else:
-            ctx.faults.record(s, "unwrap", out.error)
-    ctx.faults.need_two(len(done), "unwrapped")
-    return done
-
-
-def _unwrap_task(ctx: TaskContext, rasteriser, item) -> Unwrapped:
-    return unwrap_one(ctx, item[0], item[1], rasteriser)
-
-
-_PROCESS_RASTERISER = []
-
-
-def _process_rasteriser():
-    """The rasteriser of this (worker) process, made on first use and released at exit."""
-    if not _PROCESS_RASTERISER:
-        import atexit
-
-        from mmbuild.uv.rasterise import UVRasteriser
-
-        r = UVRasteriser()
-        atexit.register(r.release)
-        _PROCESS_RASTERISER.append(r)
-    return _PROCESS_RASTERISER[0]
-
-
-# --------------------------------------------------------------------------------------
 # stage 2: alignment (TPS + groupwise flow) of the whole group
 # --------------------------------------------------------------------------------------
 
@@ -418,11 +295,10 @@ class _ScanFault(Exception):
         self.error = error
 
 
-def align_stage(ctx: StageContext, unwrapped: list[Unwrapped], transferred: dict) -> Alignment:
-    """Align the group into ``cache/<name>/map-<group>.npy`` (reused when all exist); a scan
+def align_stage(ctx: StageContext, unwrapped: list, transferred: dict) -> Alignment:
+    """Align the group (``unwrapped``: :class:`mmbuild.build.unwrapping.Unwrapped`) into ``cache/<name>/map-<group>.npy`` (reused when all exist); a scan
     whose alignment fails is recorded and the group is aligned again without it."""
     group = list(unwrapped)
-    images = _OneScanImages(ctx.paths)
     while True:
         trusted = np.array([u.scan.name not in transferred for u in group])
         lm_px = np.stack([u.landmark_px for u in group])
@@ -433,17 +309,16 @@ def align_stage(ctx: StageContext, unwrapped: list[Unwrapped], transferred: dict
         info = ctx.paths.alignment_info(key)
         try:
             if not (info.exists() and all(ctx.paths.alignment_map(u.scan.name, key).exists() for u in group)):
-                history, flowed = _align_group(ctx, group, trusted, lm_px, ref_lm, key, images, transferred)
+                history, flowed = _align_group(ctx, group, trusted, lm_px, ref_lm, key, transferred)
                 save_json(info, {"flow": bool(flowed)})
             return Alignment(group, trusted, ref_lm, key, history, bool(json.loads(info.read_text()).get("flow", False)))
         except _ScanFault as fault:
-            images.clear()
             ctx.faults.record(group[fault.index].scan, "align", fault.error)
             del group[fault.index]
             ctx.faults.need_two(len(group), "aligned")
 
 
-def _align_group(ctx: StageContext, group, trusted, lm_px, ref_lm, key: str, images, transferred) -> list:
+def _align_group(ctx: StageContext, group, trusted, lm_px, ref_lm, key: str, transferred) -> list:
     """TPS + groupwise flow of the whole group; returns the flow history and whether the
     flow ran.
 
@@ -456,26 +331,23 @@ def _align_group(ctx: StageContext, group, trusted, lm_px, ref_lm, key: str, ima
     names = [u.scan.name for u in group]
     n = len(group)
     extra = {}
-    if cfg.align.feature_matches and trusted.any() and not trusted.all():
-        if cfg.correspond.mode in ("pairwise", "groupwise", "gmds"):
-            extra = _feature_control_points(ctx, group, trusted, lm_px, ref_lm, transferred)
-        else:
-            log.warning("align.feature_matches needs functional maps (correspond.mode = \"pairwise\", "
-                        "\"groupwise\" or \"gmds\"), not %r: landmarks only", cfg.correspond.mode)
+    if cfg.align.feature_matches and trusted.any() and not trusted.all():  # with maps (BuildConfig checks)
+        extra = _feature_control_points(ctx, group, trusted, lm_px, ref_lm, transferred)
     work = {j: paths.work_map(names[j]) for j in range(n)}
     # each round of the flow reads every scan twice: its flow image is made from the UV
-    # images (four EXR files) once and kept beside them until the alignment is done
+    # images it needs once and kept beside them until the alignment is done
     feature = {j: paths.scan(names[j]) / "flow-feature.npz" for j in range(n)}
     for f in feature.values():  # never one left by an interrupted alignment
         f.unlink(missing_ok=True)
 
     def load(j):
         if not feature[j].exists():
-            im = images(names[j])
-            f = flow_feature(im.texture, im.normals, channels=cfg.flow.channels,
-                             curvature=im.extras.get("_mean_curvature"))
-            save_npz(feature[j], {"feature": f, "mask": im.mask})
-            return f, im.mask
+            im = load_uv_parts(paths.uv_images(names[j]),
+                               ("texture", "mask", "extras") + (("normal",) if "normals" in cfg.flow.channels else ()))
+            f = flow_feature(im["texture"], im.get("normal"), channels=cfg.flow.channels,
+                             curvature=im["extras"].get("_mean_curvature"))
+            save_npz(feature[j], {"feature": f, "mask": im["mask"]})
+            return f, im["mask"]
         with np.load(feature[j], allow_pickle=False) as z:
             return z["feature"], z["mask"]
 
@@ -492,18 +364,22 @@ def _align_group(ctx: StageContext, group, trusted, lm_px, ref_lm, key: str, ima
         log.info("landmark noise %.2f mm per axis: TPS smoothing %.3g px², anchor strength %.2f",
                  noise.sigma_px / ppm, noise.tps_regularisation, noise.anchor_strength)
 
+    near = []
+
     def near_landmarks():
         from scipy.spatial import cKDTree
 
         # brows, lash lines and lips near the landmarks are shared by everyone and left out
-        yy, xx = np.mgrid[: size[0], : size[1]]
-        near = cKDTree(ref_lm).query(np.stack([xx.ravel(), yy.ravel()], 1), distance_upper_bound=8.0 * ppm)[0]
-        return np.isfinite(near).reshape(size)
+        if not near:
+            yy, xx = np.mgrid[: size[0], : size[1]]
+            d = cKDTree(ref_lm).query(np.stack([xx.ravel(), yy.ravel()], 1), distance_upper_bound=8.0 * ppm)[0]
+            near.append(np.isfinite(d).reshape(size))
+        return near[0]
 
     def skin_gate():
         # skin detail of one person agrees, of different people not (about 0)
         sel = np.unique(np.linspace(0, n - 1, min(n, 12)).round().astype(int))  # bounded memory
-        agree = texture_agreement(len(sel), lambda k: (images(names[sel[k]]).texture, images(names[sel[k]]).mask),
+        agree = texture_agreement(len(sel), lambda k: _texture_and_mask(paths, names[sel[k]]),
                                   lambda k: np.load(work[sel[k]], allow_pickle=False), sigma=0.5 * ppm,
                                   exclude=near_landmarks())
         med = float(np.nanmedian(agree)) if np.isfinite(agree).any() else 0.0
@@ -648,7 +524,7 @@ def template_stage(ctx: StageContext, alignment: Alignment) -> Template:
         xyz, n = ctx.engine.total(partial(_shape_part, ctx.task, alignment.group), alignment.names[:_SHAPE_SCANS],
                                   desc="template: mean shape")
         jaw_mm = jaw_distance(xyz / np.maximum(n, 1)[..., None], n > 0, alignment.ref_lm)
-    region = face_region(covered, alignment.ref_lm, cfg.template.region, facing=facing, jaw_distance=jaw_mm,
+    region = face_region(covered, alignment.ref_lm, cfg.template.region, facing=facing, jaw_mm=jaw_mm,
                          below_jaw=cfg.template.below_jaw)
     if cfg.template.mesh:
         return template_from_mesh(cfg.template.mesh, ctx.layout, alignment.ref_lm, size)
@@ -668,12 +544,20 @@ def _coverage_part(ctx: TaskContext, group: str, end_on: bool, name: str):
     wm = warp_mask(im["mask"], m)
     axial = 0.0
     if end_on:
-        nrm = np.nan_to_num(warp_image(im["normal"], m, mask=im["mask"]))
-        # the direction at the scan pixel each reference pixel comes from
-        along = (nrm * ctx.layout.meridian_at_pixels(m, ctx.size)).sum(-1) if ctx.layout.projection == "capsule" \
-            else nrm[:, :, 1]
-        axial = np.where(wm, np.abs(along), 0.0)
+        # at each of the scan's own pixels (the direction depends on the pixel alone), then warped
+        along = np.abs((im["normal"] * _meridian_image(ctx.layout, ctx.size)).sum(-1))
+        axial = np.where(wm, np.nan_to_num(warp_image(along, m, mask=im["mask"])), 0.0)
     return wm.astype(np.float64), axial
+
+
+@functools.lru_cache(maxsize=4)
+def _meridian_image(layout, size) -> np.ndarray:
+    """:meth:`UVLayout.meridian_at_pixels` at every pixel of a UV image ``(H, W, 3)`` float32
+    (read-only; computed once per layout)."""
+    yy, xx = np.mgrid[: size[0], : size[1]].astype(np.float64)
+    out = layout.meridian_at_pixels(np.stack([xx, yy], -1), size).astype(np.float32)
+    out.setflags(write=False)
+    return out
 
 
 def _shape_part(ctx: TaskContext, group: str, name: str):
@@ -724,6 +608,8 @@ def slide_stage(ctx: StageContext, alignment: Alignment, template: Template) -> 
     trusted = alignment.trusted if alignment.trusted.any() else np.ones(n, bool)
     calibrate = trusted[:, None, None] & (d_mm < 3.0)[None]
     shift = np.zeros((n, h, w, 2))  # grid pixels moved from the aligned maps' sample points
+    for nm in names:  # never one left by an interrupted slide
+        _slide_surface_file(ctx.task, nm).unlink(missing_ok=True)
     sample = partial(_slide_sample, ctx.task, alignment.group)
     for r in range(sl.rounds):
         where = grid[None] + shift * stride
@@ -744,12 +630,22 @@ def _slide_sample(ctx: TaskContext, group: str, item):
     """A scan's registered surface ``(h, w, 3)`` and its validity at reference pixels ``where``."""
     name, where = item
     m = np.load(ctx.paths.alignment_map(name, group), allow_pickle=False)
-    im = load_uv_parts(ctx.paths.uv_images(name), ("shape", "mask"))
-    shape, mask = im["shape"], im["mask"]
+    cached = _slide_surface_file(ctx, name)
+    if cached.exists():
+        with np.load(cached, allow_pickle=False) as z:
+            shape, mask = z["shape"], z["mask"]
+    else:  # the EXR files once; plain arrays for the later rounds (removed by _slide_write)
+        im = load_uv_parts(ctx.paths.uv_images(name), ("shape", "mask"))
+        shape, mask = im["shape"], im["mask"]
+        save_npz(cached, {"shape": shape, "mask": mask})
     src, ok = bilinear(m, where.reshape(-1, 2), mask=np.isfinite(m).all(2))
     pts, valid = bilinear(shape, src, mask=mask)
     valid &= ok
     return np.nan_to_num(pts).reshape(where.shape[:2] + (3,)), valid.reshape(where.shape[:2])
+
+
+def _slide_surface_file(ctx: TaskContext, name: str):
+    return ctx.paths.scan(name) / "slide-surface.npz"
 
 
 def _slide_write(ctx: TaskContext, group: str, key: str, stride: int, item) -> None:
@@ -767,6 +663,7 @@ def _slide_write(ctx: TaskContext, group: str, key: str, stride: int, item) -> N
         if old.name not in (f"map-{group}.npy", f"map-{key}.npy", "map-work.npy"):
             old.unlink()
     save_npy(ctx.paths.alignment_map(name, key), new)
+    _slide_surface_file(ctx, name).unlink(missing_ok=True)
 
 
 # --------------------------------------------------------------------------------------
@@ -789,8 +686,8 @@ class Resampled:
     template_ids: np.ndarray
 
 
-def resample_one(ctx: TaskContext, group: str, template: Template, extra_names, u: Unwrapped):
-    """One scan's aligned UV images (its map of the aligned group ``group``) sampled at the
+def resample_one(ctx: TaskContext, group: str, template: Template, extra_names, u):
+    """One scan's (``u``, an :class:`mmbuild.build.unwrapping.Unwrapped`) aligned UV images (its map of the aligned group ``group``) sampled at the
     template vertices.
 
     Returns

@@ -50,13 +50,13 @@ def template_from_mesh(path, layout: UVLayout, ref_lm: np.ndarray, size) -> Temp
 
 
 def face_region(covered: np.ndarray, ref_lm: np.ndarray, crop: str = "face", *,
-                facing: np.ndarray | None = None, jaw_distance: np.ndarray | None = None,
+                facing: np.ndarray | None = None, jaw_mm: np.ndarray | None = None,
                 below_jaw: float = np.inf) -> np.ndarray:
     """The template region: reference pixels covered by enough scans, cropped by ``crop``
     (see ``TemplateOptions.region``; ``facing``: pixels whose surface faces the
     cylinder's side), the largest connected piece with its holes filled where covered.
 
-    With ``crop="all"`` and a ``jaw_distance`` image ``(H, W)`` (each pixel's 3D distance
+    With ``crop="all"`` and a ``jaw_mm`` image ``(H, W)`` (each pixel's 3D distance
     from the nearest jaw landmark), pixels below the jaw line farther than ``below_jaw``
     from it are left out.
     """
@@ -81,7 +81,7 @@ def face_region(covered: np.ndarray, ref_lm: np.ndarray, crop: str = "face", *,
         # beyond the landmark hull: only surface facing the cylinder's side more than its
         # axis (a UV pixel end-on spans millimetres and nothing anchors the map there)
         region = covered & (inside | (True if facing is None else facing))
-    if crop == "shared" or (crop == "all" and jaw_distance is not None):
+    if crop == "shared" or (crop == "all" and jaw_mm is not None):
         jaw = _jaw_points(lm)
         jaw = jaw[np.argsort(jaw[:, 0])]
         jaw_row = np.interp(np.arange(w), jaw[:, 0], jaw[:, 1])
@@ -91,9 +91,9 @@ def face_region(covered: np.ndarray, ref_lm: np.ndarray, crop: str = "face", *,
             region &= np.arange(h)[:, None] <= (jaw_row + 0.04 * height)[None, :]
         else:
             # under the chin only so far from the jaw: the spread grows with that distance
-            jd = np.asarray(jaw_distance, dtype=np.float64)
+            jd = np.asarray(jaw_mm, dtype=np.float64)
             if jd.shape != (h, w):
-                raise ValueError(f"jaw_distance must have shape {(h, w)}, got {jd.shape}")
+                raise ValueError(f"jaw_mm must have shape {(h, w)}, got {jd.shape}")
             region &= ~((np.arange(h)[:, None] > jaw_row[None, :]) & (jd > below_jaw))
     lab, k = ndimage.label(region)
     if k == 0:

@@ -95,12 +95,16 @@ def _shipped_reference() -> TexturedMesh:
     return face.mesh.replace(source=f"<{SHIPPED_REFERENCE_NAME}: synthetic mean face, mmbuild.datasets.synth>")
 
 
+#: eigenfunctions of the reference that the registration's displacement is made of
+REGISTRATION_BASIS = 100
+
+
 @lru_cache(maxsize=1)
 def _shipped_basis() -> Eigenbasis:
     from mmbuild.geometry.laplacian import eigenbasis
 
     ref = _shipped_reference()
-    return eigenbasis(ref.vertices, ref.faces, k=100)
+    return eigenbasis(ref.vertices, ref.faces, k=REGISTRATION_BASIS)
 
 
 def shipped_reference() -> TexturedMesh:
@@ -400,7 +404,7 @@ def transfer_landmarks(reference: TexturedMesh, scans: list, *, k: int = 30, k_b
     return out
 
 
-def register_landmarks(reference: TexturedMesh, scan: TexturedMesh, *, k_basis: int = 100,
+def register_landmarks(reference: TexturedMesh, scan: TexturedMesh, *, k_basis: int = REGISTRATION_BASIS,
                        schedule=REGISTER_ONLY_SCHEDULE, color_weight: float = REGISTER_COLOR_WEIGHT,
                        cache_dir=None, basis: Eigenbasis | None = None) -> LandmarkTransfer:
     """Carry the reference's landmarks to a scan by registration alone (no functional map).
@@ -536,7 +540,7 @@ def transfer_to_each(reference: TexturedMesh, items: list, load, *, k: int = 30,
         return done
 
     if mode == "register":
-        basis = cached_eigenbasis(reference.vertices, reference.faces, k=100, cache_dir=cache_dir)
+        basis = cached_eigenbasis(reference.vertices, reference.faces, k=REGISTRATION_BASIS, cache_dir=cache_dir)
         return per_scan(partial(_register_one, reference, basis, load), "correspond: registration")
     ref_spec = spectrum(reference, cache_dir=cache_dir)
     if mode == "groupwise":

@@ -312,25 +312,34 @@ def load_uv_parts(json_path, parts=("shape", "mask")) -> dict:
     ----------
     json_path : path-like
         The ``NAME.json`` sidecar.
-    parts : sequence of {"shape", "normal", "texture", "mask"}
+    parts : sequence of {"shape", "normal", "texture", "mask", "extras"}
 
     Returns
     -------
     dict
         ``"shape"``, ``"normal"`` ``(H, W, 3)``, ``"texture"`` ``(H, W, C)`` float32 and
-        ``"mask"`` ``(H, W)`` bool, those asked for.
+        ``"mask"`` ``(H, W)`` bool, those asked for; ``"extras"``: ``{name: (H, W) float32}``
+        (empty when the scan has none).
     """
     from mmbuild.io import load_image
 
     json_path, meta = _read_sidecar(json_path)
     out = {}
     for part in parts:
-        if part not in ("shape", "normal", "texture", "mask"):
+        if part not in ("shape", "normal", "texture", "mask", "extras"):
             raise ValueError(f"unknown UV image part {part!r}")
         try:
-            name = meta["files"][part]
-        except (KeyError, TypeError) as exc:
+            if part == "extras":
+                names = meta.get("extras", []) if "extra" in meta["files"] else []
+                name = meta["files"]["extra"] if names else None
+            else:
+                name = meta["files"][part]
+        except (KeyError, TypeError, AttributeError) as exc:
             raise InputError(json_path, f"missing or malformed field ({exc})") from None
+        if part == "extras":
+            ex = load_image(json_path.parent / name) if name else None
+            out[part] = {k: ex[:, :, i] for i, k in enumerate(names)} if name else {}
+            continue
         img = load_image(json_path.parent / name)
         out[part] = img[:, :, 0] > 0.5 if part == "mask" else img
     return out

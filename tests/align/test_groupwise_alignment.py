@@ -102,6 +102,23 @@ def test_groupwise_flow_onto_the_landmarked_scans(target):
         assert np.allclose(shift[1] - shift[0], d, atol=0.3) and np.linalg.norm(shift[0]) > 0.8
 
 
+def test_groupwise_flow_at_a_quarter_of_the_size_recovers_the_shift():
+    """The flow estimated at scale 0.25: a scan moved by d = (8, -6) px gets a map moved by d at
+    full size (d / 4 at the flow's size)."""
+    size = (256, 256)
+    base = cv2.resize(pattern((80, 80), 3)[..., 0], (320, 320), interpolation=cv2.INTER_CUBIC)[..., None]
+    d = np.array([8.0, -6.0])
+    feats = [base[32:288, 32:288], np.roll(base, (int(d[1]), int(d[0])), axis=(0, 1))[32:288, 32:288]]
+    maps = {0: identity_map(size), 1: identity_map(size)}
+    mask = np.ones(size, bool)
+    hist = groupwise_flow(2, lambda i: (feats[i], mask), lambda i: maps[i], maps.__setitem__, rounds=3,
+                          scale=0.25, target_scans=np.array([True, False]))
+    inner = (slice(40, 216), slice(40, 216))
+    shift = [(maps[i] - identity_map(size))[inner].reshape(-1, 2).mean(0) for i in (0, 1)]
+    assert np.allclose(shift[0], 0, atol=0.2) and np.allclose(shift[1], d, atol=0.6)
+    assert maps[1].shape == size + (2,) and hist[-1].residual < hist[0].residual
+
+
 def test_groupwise_flow_target_scans_are_checked():
     with pytest.raises(ValueError, match=r"target_scans must be a \(n_scans,\) = \(2,\) bool"):
         groupwise_flow(2, None, None, None, target_scans=np.array([False, False]))

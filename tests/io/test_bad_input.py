@@ -436,7 +436,9 @@ def test_bad_configuration_is_refused_before_any_scan_is_read(tmp_path, capfd):
                       ("[sound]\nlevel = 1", "[sound]"), ('[flow]\nchannels = ["sound"]', "flow.channels"),
                       ("[template]\ncoverage = 1.5", "template.coverage"),
                       ("[model]\nn_components = 0", "model.n_components"),
-                      ("flow_rounds = 1", "'flow_rounds' is now 'flow.rounds'")):
+                      ("flow_rounds = 1", "'flow_rounds' is now 'flow.rounds'"),
+                      ('[align]\nfeature_matches = true\n[correspond]\nmode = "register"',
+                       "align.feature_matches: needs functional maps")):
         (tmp_path / "c.toml").write_text(text + "\n")
         rc = main(["build", str(scans), "-o", str(tmp_path / "out"), "--config", str(tmp_path / "c.toml"), "-q"])
         err = capfd.readouterr().err

@@ -58,7 +58,7 @@ def test_the_region_under_the_chin_stops_at_a_distance_from_the_jaw():
     want = np.sqrt(((xyz[..., None, :2] - jaw[None, None]) ** 2).sum(-1)).min(-1)
     assert np.allclose(jd, want, atol=1e-3)
     full = face_region(covered, lm, "all")
-    cut = face_region(covered, lm, "all", jaw_distance=jd, below_jaw=12.0)
+    cut = face_region(covered, lm, "all", jaw_mm=jd, below_jaw=12.0)
     assert (cut <= full).all()
     order = np.argsort(jaw[:, 0])
     below = np.arange(size)[:, None] > np.interp(np.arange(size), jaw[order, 0], jaw[order, 1])[None, :]
@@ -66,8 +66,8 @@ def test_the_region_under_the_chin_stops_at_a_distance_from_the_jaw():
     assert gone.any() and (below & (jd > 12.0))[gone].all()  # only far below the jaw is dropped
     assert (cut & below & (jd <= 12.0)).any()  # what lies near it stays
     assert (cut & below).sum() < (full & below).sum()
-    with pytest.raises(ValueError, match="jaw_distance"):
-        face_region(covered, lm, "all", jaw_distance=jd[:10], below_jaw=12.0)
+    with pytest.raises(ValueError, match="jaw_mm"):
+        face_region(covered, lm, "all", jaw_mm=jd[:10], below_jaw=12.0)
 
 
 @pytest.mark.parametrize("option, value", [("template.region", "head"), ("align.landmark_noise", "on"),

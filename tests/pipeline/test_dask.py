@@ -76,6 +76,15 @@ def test_engine_sums_as_a_tree_and_keeps_item_order():
     assert isinstance(start_engine(workers=1), LocalEngine)
 
 
+def test_the_default_engine_is_this_process_on_two_cores(monkeypatch):
+    import os
+
+    from mmbuild.engine import IN_PROCESS_CORES
+
+    monkeypatch.setattr(os, "cpu_count", lambda: IN_PROCESS_CORES)
+    assert isinstance(start_engine(), LocalEngine)
+
+
 def test_a_local_cluster_builds_the_model_of_one_process(scans, in_process, tmp_path):
     eng = start_engine(workers=2)
     try:

@@ -133,7 +133,7 @@ def _assert_upright_face(img, placed):
 
 
 def test_save_and_load_round_trip(james, gl_rasteriser, tmp_path):
-    from mmbuild.uv.scan import load_uv_images, save_uv_images, unwrap_scan
+    from mmbuild.uv.scan import load_uv_images, load_uv_parts, save_uv_images, unwrap_scan
 
     img = unwrap_scan(james, size=256, rasteriser=gl_rasteriser,
                       attributes={"height": james.vertices[:, 1]})
@@ -149,3 +149,10 @@ def test_save_and_load_round_trip(james, gl_rasteriser, tmp_path):
     assert not list(tmp_path.glob("*.tmp"))
     for key in ("preview", "mask"):
         assert files[key].stat().st_size > 0
+    # some parts only: the same arrays, the extras by name
+    parts = load_uv_parts(files["json"], ("mask", "extras", "normal"))
+    assert sorted(parts) == ["extras", "mask", "normal"]
+    assert np.array_equal(parts["mask"], back.mask) and np.array_equal(parts["normal"][m], back.normals[m])
+    assert list(parts["extras"]) == ["height"] and np.array_equal(parts["extras"]["height"], back.extras["height"], equal_nan=True)
+    with pytest.raises(ValueError, match="unknown UV image part 'colour'"):
+        load_uv_parts(files["json"], ("colour",))
