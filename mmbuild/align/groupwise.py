@@ -410,7 +410,7 @@ def _warped_sum(load, get_map, i):
     0 elsewhere) and its warped mask."""
     feat, mask = load(i)
     warped, wmask = warp_with_map(feat, mask, get_map(i))
-    acc = np.where(wmask[..., None] if warped.ndim == 3 else wmask, warped, 0.0).astype(np.float64)
+    acc = np.where(wmask[..., None], warped, 0.0).astype(np.float64)  # features are (H, W, K)
     return acc, wmask.astype(np.float64)
 
 
@@ -429,8 +429,8 @@ def _flow_scan(load, get_map, put_map, ref, ref_mask, scale, flow_kwargs, anchor
         log.warning("scan %d does not overlap the reference; its map is unchanged", i)
         return None
     n_both = int(both.sum())
-    diff = np.abs(np.where(both[..., None] if warped.ndim == 3 else both, warped - ref, 0.0))
-    res = float(diff.sum()) / (warped.shape[2] if warped.ndim == 3 else 1)  # the mean over channels, summed
+    diff = np.abs(np.where(both[..., None], warped - ref, 0.0))
+    res = float(diff.sum()) / warped.shape[2]  # the mean over channels, summed over pixels
     flow = _flow_at_scale(ref, warped, ref_mask, wmask, scale, flow_kwargs)
     new = compose_maps(m, flow)
     if anchors is not None and anchors[2][i]:

@@ -296,8 +296,9 @@ class _ScanFault(Exception):
 
 
 def align_stage(ctx: StageContext, unwrapped: list, transferred: dict) -> Alignment:
-    """Align the group (``unwrapped``: :class:`mmbuild.build.unwrapping.Unwrapped`) into ``cache/<name>/map-<group>.npy`` (reused when all exist); a scan
-    whose alignment fails is recorded and the group is aligned again without it."""
+    """Align the group (``unwrapped``: :class:`mmbuild.build.unwrapping.Unwrapped`) into
+    ``cache/<name>/map-<group>.npy`` (reused when all exist); a scan whose alignment fails is
+    recorded and the group is aligned again without it."""
     group = list(unwrapped)
     while True:
         trusted = np.array([u.scan.name not in transferred for u in group])
@@ -687,8 +688,8 @@ class Resampled:
 
 
 def resample_one(ctx: TaskContext, group: str, template: Template, extra_names, u):
-    """One scan's (``u``, an :class:`mmbuild.build.unwrapping.Unwrapped`) aligned UV images (its map of the aligned group ``group``) sampled at the
-    template vertices.
+    """One scan's aligned UV images (``u``, an :class:`mmbuild.build.unwrapping.Unwrapped`; its
+    map of the aligned group ``group``) sampled at the template vertices.
 
     Returns
     -------
