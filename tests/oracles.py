@@ -2,8 +2,8 @@
 
 import numpy as np
 
-from mmbuild.uv.layout import UVTriangles
-from mmbuild.uv.rasterise import Rasterisation, _check_soup, _depth01, _visible
+from mmbuild.uv.layout import UVTriangles, triangles_in_unit_square
+from mmbuild.uv.rasterise import Rasterisation, _check_soup, _depth01
 
 
 def rasterise_reference(soup: UVTriangles, size) -> Rasterisation:
@@ -18,7 +18,7 @@ def rasterise_reference(soup: UVTriangles, size) -> Rasterisation:
     px = soup.corners.copy()
     px[:, :, 0] = px[:, :, 0] * w - 0.5
     px[:, :, 1] = (1.0 - px[:, :, 1]) * h - 0.5
-    for t in np.flatnonzero(_visible(soup.corners)):
+    for t in np.flatnonzero(triangles_in_unit_square(soup.corners)):
         p = px[t]
         x0 = max(int(np.floor(p[:, 0].min())), 0)
         x1 = min(int(np.ceil(p[:, 0].max())), w - 1)

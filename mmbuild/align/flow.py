@@ -88,7 +88,7 @@ import cv2
 import numpy as np
 import scipy.sparse as sp
 
-from mmbuild.align.warps import coarse_axis, identity_map, upsample_coarse, warp_image, warp_mask
+from mmbuild.align.warps import coarse_axis, finite_pixels, identity_map, upsample_coarse, warp_image, warp_mask
 from mmbuild.errors import InputError
 
 __all__ = [
@@ -364,7 +364,7 @@ def _check_image(img, name: str) -> np.ndarray:
 
 
 def _valid_pixels(mask, hw, name: str, img: np.ndarray) -> np.ndarray:
-    finite = np.all(np.isfinite(img), axis=2)
+    finite = finite_pixels(img)
     if mask is None:
         return finite
     m = np.asarray(mask)

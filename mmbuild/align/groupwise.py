@@ -27,7 +27,7 @@ import numpy as np
 
 from mmbuild.align.flow import compose_maps, estimate_flow
 from mmbuild.align.tps import dense_map, fit_tps
-from mmbuild.align.warps import identity_map, warp_image, warp_mask
+from mmbuild.align.warps import identity_map, keep_where, warp_image, warp_mask
 from mmbuild.engine import LocalEngine
 from mmbuild.uv.layout import UVLayout
 
@@ -382,77 +382,128 @@ def groupwise_flow(n_scans: int, load: Callable[[int], tuple], get_map: Callable
         if target_scans.shape != (n_scans,) or not target_scans.any():
             raise ValueError(f"target_scans must be a (n_scans,) = ({n_scans},) bool array with at least one "
                              f"True, got shape {target_scans.shape}")
+    # In this process (and below full resolution) the mean's warps are kept at the flow's
+    # resolution for the flow of the same round, whose map is the same: one warp per scan and
+    # round instead of two (about 1.4 MB per scan at 1024² and scale 0.25). On a cluster every
+    # task warps its own.
+    kept = {} if isinstance(eng, LocalEngine) and scale < 1.0 else None
     for r in range(rounds):
         # 1. the reference: masked mean of the currently warped scans (a sum of per-scan parts)
         use = (np.ones(n_scans, bool) if target_scans is None or (target_rounds is not None and r >= target_rounds)
                else target_scans)
-        acc, cnt = eng.total(partial(_warped_sum, load, get_map), [i for i in range(n_scans) if use[i]],
-                             desc=f"flow {r + 1}/{rounds}: mean")
+        if kept is not None:
+            kept.clear()
+        acc, cnt = eng.total(partial(_warped_sum, load, get_map, scale, None if kept is None else kept.__setitem__),
+                             [i for i in range(n_scans) if use[i]], desc=f"flow {r + 1}/{rounds}: mean")
         ref_mask = cnt >= max(1.0, min_coverage * int(use.sum()))
         ref = np.where(ref_mask[..., None], acc / np.maximum(cnt, 1)[..., None], 0).astype(np.float32)
         # 2. every scan's flow against the reference (a task per scan)
-        total_flow, total_res, n_px = 0.0, 0.0, 0
-        step = partial(_flow_scan, load, get_map, put_map, ref, ref_mask, scale, flow_kwargs, anchors)
+        total_flow, total_res, n_px, n_small = 0.0, 0.0, 0, 0
+        step = partial(_flow_scan, load, get_map, put_map, _FlowTarget.of(ref, ref_mask, scale), flow_kwargs, anchors,
+                       None if kept is None else kept.pop)
         for part in eng.map(step, range(n_scans), desc=f"flow {r + 1}/{rounds}: align"):
             if part is None:
                 continue
             total_res += part[0]
             total_flow += part[1]
             n_px += part[2]
-        stats = FlowRound(r, total_flow / max(n_px, 1), total_res / max(n_px, 1))
+            n_small += part[3]
+        stats = FlowRound(r, total_flow / max(n_px, 1), total_res / max(n_small, 1))
         log.info("flow round %d: mean flow %.3f px, residual %.4f", r, stats.mean_flow_px, stats.residual)
         history.append(stats)
     return history
 
 
-def _warped_sum(load, get_map, i):
+def _warped_sum(load, get_map, scale, keep, i):
     """Scan ``i``'s part of the reference mean: its warped feature where valid (float64,
-    0 elsewhere) and its warped mask."""
+    0 elsewhere) and its warped mask; ``keep(i, _FlowSource)``, when given, keeps what the
+    round's flow needs of the warp."""
     feat, mask = load(i)
     warped, wmask = warp_with_map(feat, mask, get_map(i))
-    acc = np.where(wmask[..., None], warped, 0.0).astype(np.float64)  # features are (H, W, K)
+    if keep is not None:
+        keep(i, _FlowSource.of(warped, wmask, scale))
+    acc = keep_where(warped, wmask, 0.0).astype(np.float64)
     return acc, wmask.astype(np.float64)
 
 
-def _flow_scan(load, get_map, put_map, ref, ref_mask, scale, flow_kwargs, anchors, i):
-    """One scan's flow onto the reference, composed into its map (stored with ``put_map``).
+def _at_scale(a: np.ndarray, scale: float, nearest: bool = False) -> np.ndarray:
+    """An image at ``scale`` of its size (area averaging; nearest for masks)."""
+    h, w = a.shape[:2]
+    sz = (max(8, int(round(w * scale))), max(8, int(round(h * scale))))
+    out = cv2.resize(a, sz, interpolation=cv2.INTER_NEAREST if nearest else cv2.INTER_AREA)
+    return out[..., None] if a.ndim == 3 and out.ndim == 2 else out  # OpenCV drops a single channel
+
+
+@dataclass(frozen=True)
+class _FlowTarget:
+    """The round's reference at full size (``mask``: (H, W) bool) and at the flow's scale."""
+
+    mask: np.ndarray
+    image: np.ndarray
+    small_mask: np.ndarray
+    scale: float
+
+    @classmethod
+    def of(cls, ref: np.ndarray, ref_mask: np.ndarray, scale: float) -> "_FlowTarget":
+        if scale == 1.0:
+            return cls(ref_mask, ref, ref_mask, scale)
+        return cls(ref_mask, _at_scale(ref, scale), _at_scale(ref_mask.astype(np.uint8), scale, True) > 0, scale)
+
+
+@dataclass(frozen=True)
+class _FlowSource:
+    """A scan's warped feature as the flow takes it: at the flow's scale (NaN-free below full
+    size), its mask there, and its full-size mask packed into bits."""
+
+    image: np.ndarray
+    small_mask: np.ndarray
+    mask_bits: np.ndarray
+    shape: tuple
+
+    @classmethod
+    def of(cls, warped: np.ndarray, wmask: np.ndarray, scale: float) -> "_FlowSource":
+        bits = np.packbits(wmask)
+        if scale == 1.0:
+            return cls(warped, wmask, bits, wmask.shape)
+        return cls(_at_scale(np.nan_to_num(warped), scale), _at_scale(wmask.astype(np.uint8), scale, True) > 0,
+                   bits, wmask.shape)
+
+    def mask(self) -> np.ndarray:
+        return np.unpackbits(self.mask_bits, count=int(np.prod(self.shape))).reshape(self.shape).astype(bool)
+
+
+def _flow_scan(load, get_map, put_map, target: _FlowTarget, flow_kwargs, anchors, kept, i):
+    """One scan's flow onto the reference, composed into its map (stored with ``put_map``);
+    ``kept(i)`` returns its warp from the round's mean, when there is one.
 
     Returns
     -------
-    (residual sum, flow length sum, pixels) or None when the scan misses the reference
+    (residual sum, flow length sum, pixels, pixels at the flow's scale) or None when the scan
+    misses the reference. The residual is the mean absolute feature difference over the
+    channels, summed over the pixels both cover at the flow's scale.
     """
-    feat, mask = load(i)
     m = get_map(i)
-    warped, wmask = warp_with_map(feat, mask, m)
-    both = wmask & ref_mask
+    src = kept(i, None) if kept is not None else None
+    if src is None:
+        feat, mask = load(i)
+        src = _FlowSource.of(*warp_with_map(feat, mask, m), target.scale)
+    wmask = src.mask()
+    both = wmask & target.mask
     if not both.any():
         log.warning("scan %d does not overlap the reference; its map is unchanged", i)
         return None
     n_both = int(both.sum())
-    diff = np.abs(np.where(both[..., None], warped - ref, 0.0))
-    res = float(diff.sum()) / warped.shape[2]  # the mean over channels, summed over pixels
-    flow = _flow_at_scale(ref, warped, ref_mask, wmask, scale, flow_kwargs)
+    both_small = src.small_mask & target.small_mask
+    res = cv2.norm(src.image, target.image, cv2.NORM_L1, mask=both_small.view(np.uint8)) / src.image.shape[2]
+    flow = estimate_flow(target.image, src.image, mask=target.small_mask, source_mask=src.small_mask, **flow_kwargs)
+    if target.scale != 1.0:
+        flow = _resize_flow(flow, target.mask.shape)
     new = compose_maps(m, flow)
     if anchors is not None and anchors[2][i]:
         new = anchor_map(new, anchors[0], anchors[1][i], strength=float(anchors[3]) if len(anchors) > 3 else 1.0)
     put_map(i, new)
     mag = np.where(both, np.hypot(flow[..., 0], flow[..., 1]), 0.0)
-    return res, float(mag.sum()), n_both
-
-
-def _flow_at_scale(ref, src, ref_mask, src_mask, scale, flow_kwargs):
-    """:func:`estimate_flow` of ``src`` onto ``ref``, estimated at ``scale`` of the resolution."""
-    if scale == 1.0:
-        return estimate_flow(ref, src, mask=ref_mask, source_mask=src_mask, **flow_kwargs)
-    h, w = ref.shape[:2]
-    sz = (max(8, int(round(w * scale))), max(8, int(round(h * scale))))
-
-    def small(a, nearest=False):
-        return cv2.resize(a, sz, interpolation=cv2.INTER_NEAREST if nearest else cv2.INTER_AREA)
-
-    flow = estimate_flow(small(ref), small(np.nan_to_num(src)), mask=small(ref_mask.astype(np.uint8), True) > 0,
-                         source_mask=small(src_mask.astype(np.uint8), True) > 0, **flow_kwargs)
-    return _resize_flow(flow, ref.shape[:2])
+    return res, float(mag.sum()), n_both, int(both_small.sum())
 
 
 # --------------------------------------------------------------------------------------

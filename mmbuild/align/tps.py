@@ -58,6 +58,7 @@ the local contrast), so images are remapped in groups of 1, 3 or 4 channels.
 
 from __future__ import annotations
 
+import functools
 import logging
 from dataclasses import dataclass
 from typing import Sequence
@@ -380,12 +381,33 @@ def dense_map(tps: TPS, shape, *, stride: int = 8) -> np.ndarray:
         pts = ident.reshape(-1, 2).astype(np.float64)
         return tps(pts).reshape(H, W, 2).astype(np.float32)
     xs, ys = coarse_axis(W, stride), coarse_axis(H, stride)
-    gx, gy = np.meshgrid(xs, ys)
-    grid = np.stack([gx.ravel(), gy.ravel()], axis=1)
-    disp = (tps(grid) - grid).reshape(ys.size, xs.size, 2)
+    if xs.size * ys.size * tps.n_points <= _EVAL_BLOCK:  # one block of tps(grid): kept per point set
+        grid, kernel = _grid_kernel(tps.control_points.tobytes(), tps.n_points, H, W, stride)
+        f = tps.affine[0] + grid @ tps.affine[1:] + kernel @ tps.weights
+    else:
+        gx, gy = np.meshgrid(xs, ys)
+        grid = np.stack([gx.ravel(), gy.ravel()], axis=1)
+        f = tps(grid)
+    disp = (f - grid).reshape(ys.size, xs.size, 2)
     out = upsample_coarse(disp, (H, W), stride)
     out += identity_map((H, W))
     return out
+
+
+@functools.lru_cache(maxsize=2)
+def _grid_kernel(points: bytes, n: int, H: int, W: int, stride: int) -> tuple[np.ndarray, np.ndarray]:
+    """The coarse grid of :func:`dense_map` ``(g, 2)`` and its kernel block ``(g, n)`` against
+    the control points (read-only; at most ``_EVAL_BLOCK`` entries). Kept for the last two
+    control-point sets: splines fitted again and again to the same points (the landmark TPS
+    and the flow's anchoring: the reference's landmarks, every scan and round) then cost a
+    matrix product each."""
+    xs, ys = coarse_axis(W, stride), coarse_axis(H, stride)
+    gx, gy = np.meshgrid(xs, ys)
+    grid = np.stack([gx.ravel(), gy.ravel()], axis=1)
+    kernel = _kernel(_sq_dists(grid, np.frombuffer(points, np.float64).reshape(n, 2)))
+    grid.flags.writeable = False
+    kernel.flags.writeable = False
+    return grid, kernel
 
 
 @dataclass(frozen=True, eq=False)

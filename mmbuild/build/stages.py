@@ -24,7 +24,7 @@ import numpy as np
 from mmbuild.align.groupwise import (TPSFailure, align_scans, estimate_landmark_noise, flow_feature,
                                      pairwise_texture_agreement, pixels_per_mm, reference_landmarks, same_skin_groups,
                                      texture_agreement)
-from mmbuild.align.warps import warp_image, warp_mask
+from mmbuild.align.warps import keep_where, warp_image, warp_mask
 from mmbuild.build.cache import BuildLayout, hash_json, source_key
 from mmbuild.build.config import CACHE_VERSION, BuildConfig
 from mmbuild.build.template import face_region, jaw_distance, template_from_mesh
@@ -567,7 +567,7 @@ def _shape_part(ctx: TaskContext, group: str, name: str):
     m = np.load(ctx.paths.alignment_map(name, group), allow_pickle=False)
     im = load_uv_parts(ctx.paths.uv_images(name), ("mask", "shape"))
     wm = warp_mask(im["mask"], m)
-    xyz = np.where(wm[..., None], np.nan_to_num(warp_image(im["shape"], m, mask=im["mask"])), 0.0)
+    xyz = np.nan_to_num(keep_where(warp_image(im["shape"], m, mask=im["mask"]), wm, 0.0), copy=False)
     return xyz.astype(np.float64), wm.astype(np.float64)
 
 

@@ -54,6 +54,10 @@ def _obj_floats(lines: list[bytes], data: bytes, path, keyword: str, ncols: int)
                                f"'{keyword} {bad.decode(errors='replace').strip()}' needs at "
                                f"least {ncols} numbers")
     k = int(counts.min()) if counts.size else ncols
+    if (counts == k).all():
+        flat = _parse_floats(block)
+        if flat is not None and flat.size == counts.size * k:
+            return flat.reshape(-1, k)
     tokens = block.split() if (counts == k).all() else [x for s in lines for x in s.split()[:k]]
     try:
         flat = np.array(list(map(float, tokens)), dtype=np.float64)
@@ -71,6 +75,19 @@ def _obj_floats(lines: list[bytes], data: bytes, path, keyword: str, ncols: int)
 
 _FACE_CHARS = np.zeros(256, dtype=bool)
 _FACE_CHARS[list(b" \t\n0123456789-/")] = True
+
+
+def _parse_floats(block: bytes) -> np.ndarray | None:
+    """Whitespace-separated floats (numpy's C parser, correctly rounded as ``float()``, ~5x
+    faster), or None if any token is not one (the caller then parses token by token)."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        try:
+            if hasattr(np, "fromstring"):
+                return np.fromstring(block, dtype=np.float64, sep=" ")
+        except (ValueError, DeprecationWarning):
+            pass
+    return None
 
 
 def _parse_ints(block: bytes) -> np.ndarray | None:

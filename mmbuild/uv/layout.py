@@ -38,7 +38,7 @@ import numpy as np
 from mmbuild.errors import InputError
 
 __all__ = ["uv_to_pixel", "pixel_to_uv", "UVLayout", "UVTriangles", "project", "meridian_direction",
-           "auto_layout", "unwrap"]
+           "triangles_in_unit_square", "auto_layout", "unwrap"]
 
 log = logging.getLogger(__name__)
 
@@ -336,6 +336,33 @@ class UVTriangles:
     layout: UVLayout
 
 
+def _corner_max(a: np.ndarray) -> np.ndarray:
+    """``a.max(axis=1)`` of ``(m, 3, ...)`` per-corner values (three elementwise maxima: numpy's
+    reduction over a short axis is 3-4x slower)."""
+    return np.maximum(np.maximum(a[:, 0], a[:, 1]), a[:, 2])
+
+
+def _corner_min(a: np.ndarray) -> np.ndarray:
+    """``a.min(axis=1)`` of ``(m, 3, ...)`` per-corner values."""
+    return np.minimum(np.minimum(a[:, 0], a[:, 1]), a[:, 2])
+
+
+def triangles_in_unit_square(corners: np.ndarray) -> np.ndarray:
+    """Triangles whose bounding box meets the unit square.
+
+    Parameters
+    ----------
+    corners : (T, 3, 2) float
+        UV corners.
+
+    Returns
+    -------
+    (T,) bool
+    """
+    hi, lo = _corner_max(corners), _corner_min(corners)
+    return (hi[:, 0] >= 0) & (hi[:, 1] >= 0) & (lo[:, 0] <= 1) & (lo[:, 1] <= 1)
+
+
 def unwrap(vertices: np.ndarray, faces: np.ndarray, layout: UVLayout) -> UVTriangles:
     """Unwrap placed vertices into a UV triangle soup.
 
@@ -360,13 +387,13 @@ def unwrap(vertices: np.ndarray, faces: np.ndarray, layout: UVLayout) -> UVTrian
     tri = coords[f]  # (m, 3, 3)
     ang = tri[:, :, 0]
     rad = tri[:, :, 2]
-    on_axis = (rad <= 1e-12 * max(1.0, float(rad.max()))).any(axis=1)
-    span = ang.max(axis=1) - ang.min(axis=1)
+    on_axis = _corner_max(rad <= 1e-12 * max(1.0, float(rad.max())))
+    span = _corner_max(ang) - _corner_min(ang)
     crosses = span > np.pi
     # A seam triangle becomes continuous when its negative angles are lifted by 2π;
     # if that still spans more than π it winds around a pole: drop it.
     lifted = np.where(ang < 0, ang + 2 * np.pi, ang)
-    pole = crosses & ((lifted.max(1) - lifted.min(1)) > np.pi)
+    pole = crosses & ((_corner_max(lifted) - _corner_min(lifted)) > np.pi)
     keep_plain = ~crosses & ~on_axis
     seam = crosses & ~pole & ~on_axis
 
@@ -385,7 +412,7 @@ def unwrap(vertices: np.ndarray, faces: np.ndarray, layout: UVLayout) -> UVTrian
     e1 = corners[:, 1] - corners[:, 0]
     e2 = corners[:, 2] - corners[:, 0]
     signed = e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0]
-    inside = ((corners.max(axis=1) >= 0) & (corners.min(axis=1) <= 1)).all(axis=1)
+    inside = triangles_in_unit_square(corners)
     n_in = int(np.count_nonzero(inside))
     fold = float(np.count_nonzero(inside & (signed < 0)) / n_in) if n_in else 0.0
     dropped = int(np.count_nonzero(pole | on_axis))

@@ -24,7 +24,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from mmbuild.uv.layout import UVTriangles
+from mmbuild.uv.layout import UVTriangles, triangles_in_unit_square
 
 __all__ = [
     "create_context",
@@ -115,7 +115,7 @@ class Rasterisation:
         """``(pixels (p,) flat indices, face ids (p,), barycentrics (p, 3) float32)`` of the
         covered pixels, computed once and shared by every interpolation."""
         pix = np.flatnonzero(self.mask.ravel())
-        return pix, self.face_id.ravel()[pix], self.bary.reshape(-1, 3)[pix]
+        return pix, np.take(self.face_id.ravel(), pix), np.take(self.bary.reshape(-1, 3), pix, axis=0)
 
     @property
     def size(self) -> tuple:
@@ -128,11 +128,6 @@ def _check_soup(soup: UVTriangles):
         raise ValueError(f"soup.corners must have shape (T, 3, 2), got {soup.corners.shape}")
     if soup.depth.shape != soup.corners.shape[:2]:
         raise ValueError(f"soup.depth must have shape {soup.corners.shape[:2]}, got {soup.depth.shape}")
-
-
-def _visible(corners: np.ndarray) -> np.ndarray:
-    lo, hi = corners.min(axis=1), corners.max(axis=1)
-    return ((hi >= 0) & (lo <= 1)).all(axis=1)
 
 
 def _depth01(depth: np.ndarray) -> np.ndarray:
@@ -223,7 +218,7 @@ class UVRasteriser:
         h, w = (size, size) if np.isscalar(size) else tuple(int(s) for s in size)
         if h < 1 or w < 1 or max(h, w) > 16384:
             raise ValueError(f"size must be between 1 and 16384 pixels, got {(h, w)}")
-        vis = np.flatnonzero(_visible(soup.corners))
+        vis = np.flatnonzero(triangles_in_unit_square(soup.corners))
         if vis.size >= _MAX_IDS:
             raise ValueError(f"{vis.size} visible triangles exceed the rasteriser's limit of {_MAX_IDS}")
         data = np.empty((vis.size, 3, 3), dtype=np.float32)
@@ -251,11 +246,11 @@ class UVRasteriser:
                     vbo.release()
             raw = np.frombuffer(fbo.read(components=4, dtype="f4"), dtype=np.float32).reshape(h, w, 4)
         raw = raw[::-1]  # GL row 0 is the bottom
-        prim = np.rint(raw[:, :, 3]).astype(np.int64) - 1
-        face_id = np.full((h, w), -1, dtype=np.int64)
-        hit = prim >= 0
-        face_id[hit] = soup.face_ids[vis[prim[hit]]]
-        bary = np.where(hit[:, :, None], raw[:, :, :3], 0.0).astype(np.float32)
+        # alpha holds 1 + the index into ``vis`` (0: no triangle); one lookup gives the face id
+        ids = np.rint(raw[:, :, 3]).astype(np.int64)
+        face_id = np.take(np.concatenate([[-1], soup.face_ids[vis]]), ids)
+        hit = ids >= 1
+        bary = cv2.copyTo(np.ascontiguousarray(raw[:, :, :3]), hit.view(np.uint8), np.zeros((h, w, 3), np.float32))
         return Rasterisation(face_id=face_id, bary=bary)
 
 
@@ -293,11 +288,12 @@ def interpolate(raster: Rasterisation, faces: np.ndarray, values: np.ndarray, *,
     if fid.size:
         if fid.max() >= f.shape[0]:
             raise ValueError(f"the rasterisation refers to face {int(fid.max())} but faces has {f.shape[0]} rows")
-        corners = f[fid]  # (p, 3)
+        # np.take: 2-5x faster than fancy indexing for these row gathers, same values
+        corners = np.take(f, fid, axis=0)  # (p, 3)
         v32 = vals.astype(np.float32, copy=False)  # the images are float32 anyway
-        acc = b[:, 0:1] * v32[corners[:, 0]]
-        acc += b[:, 1:2] * v32[corners[:, 1]]
-        acc += b[:, 2:3] * v32[corners[:, 2]]
+        acc = b[:, 0:1] * np.take(v32, corners[:, 0], axis=0)
+        acc += b[:, 1:2] * np.take(v32, corners[:, 1], axis=0)
+        acc += b[:, 2:3] * np.take(v32, corners[:, 2], axis=0)
         out[pix] = acc
     out = out.reshape(h, w, vals.shape[1])
     return out[:, :, 0] if one_d else out

@@ -144,7 +144,7 @@ def unwrap_scan(mesh: TexturedMesh, *, projection: str | None = None, size=1024,
     cols += [a[:, None] for a in attrs.values()]
     stack = interpolate(raster, f, np.hstack([np.asarray(c, dtype=np.float32) for c in cols]))
     shape, nrm = stack[:, :, 0:3], stack[:, :, 3:6]
-    length = np.linalg.norm(nrm, axis=2, keepdims=True)
+    length = np.sqrt(nrm[..., 0] * nrm[..., 0] + nrm[..., 1] * nrm[..., 1] + nrm[..., 2] * nrm[..., 2])[..., None]
     nrm = np.divide(nrm, length, out=np.full_like(nrm, np.nan), where=length > 0)
     if mesh.has_texture:
         texture = sample_texture(raster, mesh.faces_uv, mesh.uv, mesh.texture)

@@ -4,7 +4,8 @@ import numpy as np
 import pytest
 
 from mmbuild.align.tps import TPS, dense_map, fit_tps, warp_to_reference
-from mmbuild.align.warps import coarse_axis, identity_map, upsample_coarse, warp_image, warp_mask
+from mmbuild.align.warps import (coarse_axis, finite_pixels, identity_map, keep_where, upsample_coarse, warp_image,
+                                 warp_mask)
 from mmbuild.errors import InputError
 from mmbuild.uv.layout import pixel_to_uv, uv_to_pixel
 
@@ -104,6 +105,22 @@ def test_dense_map_matches_exact_evaluation_within_documented_bound(stride, mean
     err = np.linalg.norm(m[pts[:, 1], pts[:, 0]] - tps(pts.astype(float)), axis=1)
     assert err.mean() < mean_bound
     assert err.max() < max_bound
+
+
+def test_dense_map_refits_on_the_same_points_equal_a_fresh_evaluation():
+    # the coarse grid's kernel block is kept per control-point set: refits with new targets on
+    # the same points (the flow's anchoring) must give what evaluating the spline gives
+    ref, _ = face_landmarks(68)
+    ref = ref * 0.25
+    rng = np.random.default_rng(1)
+    xs, ys = coarse_axis(260, 8), coarse_axis(300, 8)
+    gx, gy = np.meshgrid(xs, ys)
+    grid = np.stack([gx.ravel(), gy.ravel()], axis=1)
+    for k in range(3):
+        tps = fit_tps(ref, ref + rng.normal(scale=3.0, size=ref.shape), regularisation=0.5 * k)
+        disp = (tps(grid) - grid).reshape(ys.size, xs.size, 2)
+        expect = upsample_coarse(disp, (300, 260), 8) + identity_map((300, 260))
+        np.testing.assert_array_equal(dense_map(tps, (300, 260), stride=8), expect)
 
 
 def test_regularisation_smooths_towards_the_affine_least_squares_fit():
@@ -286,6 +303,24 @@ def test_masked_pixels_never_leak_into_valid_output():
     assert np.abs(out[valid] - expect[valid]).max() < BILINEAR_BOUND
     # Non-finite pixels count as no data even without a mask.
     assert np.all(np.isfinite(warp_image(dirty, m)[valid & (np.abs(yy - 5) > 1)]))
+
+
+@pytest.mark.parametrize("shape", [(7, 9), (7, 9, 1), (7, 9, 2), (7, 9, 5), (1, 1, 3)])
+def test_keep_where_and_finite_pixels_equal_their_numpy_definitions(shape):
+    rng = np.random.default_rng(3)
+    img = rng.normal(size=shape).astype(np.float32)
+    img.reshape(-1)[rng.choice(img.size, img.size // 4)] = np.nan
+    img.reshape(-1)[:1] = np.inf
+    where = rng.random(shape[:2]) > 0.4
+    before = img.copy()
+    for fill in (0.0, np.nan, -2.5):
+        got = keep_where(img, where, fill)
+        expect = np.where(where[..., None] if img.ndim == 3 else where, img, np.float32(fill))
+        assert got.dtype == np.float32 and got.shape == img.shape
+        np.testing.assert_array_equal(got, expect)
+    np.testing.assert_array_equal(img, before)  # a new array; the input is untouched
+    expect = np.isfinite(img).all(axis=2) if img.ndim == 3 else np.isfinite(img)
+    np.testing.assert_array_equal(finite_pixels(img), expect)
 
 
 def test_nearest_and_cubic_interpolation():

@@ -2,7 +2,7 @@ import numpy as np
 import pytest
 
 from meshes import capsule, cylinder, uv_sphere
-from mmbuild.uv.layout import UVLayout, auto_layout, meridian_direction, project, unwrap
+from mmbuild.uv.layout import UVLayout, auto_layout, meridian_direction, project, triangles_in_unit_square, unwrap
 
 
 def test_cylindrical_projection_is_analytic():
@@ -155,3 +155,19 @@ def test_layout_validates():
         UVLayout("cylindrical", (1, 0), (0, 1))
     with pytest.raises(ValueError, match="projection"):
         UVLayout("conical", (0, 1), (0, 1))
+
+
+def test_triangles_in_unit_square_are_those_whose_box_meets_it():
+    tris = np.array([
+        [[0.2, 0.2], [0.4, 0.2], [0.3, 0.5]],     # inside
+        [[-0.5, 0.5], [-0.1, 0.5], [-0.3, 0.8]],  # left of it
+        [[0.5, 1.2], [0.6, 1.5], [0.7, 1.1]],     # above it
+        [[-0.2, -0.2], [0.1, -0.2], [0.0, 0.1]],  # across a corner
+        [[1.0, 0.3], [1.4, 0.3], [1.2, 0.6]],     # touching the right edge
+        [[0.3, -0.4], [0.6, -0.4], [0.5, -1e-9]],  # just below
+    ])
+    np.testing.assert_array_equal(triangles_in_unit_square(tris), [True, False, False, True, True, False])
+    rng = np.random.default_rng(0)
+    many = rng.uniform(-1, 2, size=(500, 3, 2))
+    expect = (many.max(axis=1) >= 0).all(axis=1) & (many.min(axis=1) <= 1).all(axis=1)
+    np.testing.assert_array_equal(triangles_in_unit_square(many), expect)
