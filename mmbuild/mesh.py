@@ -221,7 +221,8 @@ def vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
         Unit normals; zero for vertices used by no face.
     """
     v = vertices
-    fn = np.cross(v[faces[:, 1]] - v[faces[:, 0]], v[faces[:, 2]] - v[faces[:, 0]])  # 2*area weighted
+    v0, v1, v2 = (np.take(v, faces[:, k], axis=0) for k in range(3))  # np.take: faster than v[idx]
+    fn = np.cross(v1 - v0, v2 - v0)  # 2*area weighted
     n = v.shape[0]
     out = np.stack([sum(np.bincount(faces[:, k], fn[:, c], minlength=n) for k in range(3))
                     for c in range(3)], axis=1)

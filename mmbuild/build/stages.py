@@ -36,7 +36,7 @@ from mmbuild.io.scans import ScanSource, has_landmarks, load_source, source_labe
 from mmbuild.mesh import TexturedMesh
 from mmbuild.uv.layout import UVLayout
 from mmbuild.uv.resample import Template, bilinear, grid_template, resample
-from mmbuild.uv.scan import load_uv_images, load_uv_parts, unwrap_scan
+from mmbuild.uv.scan import load_uv_parts, unwrap_scan
 
 __all__ = ["Scan", "FaultLog", "StageContext", "Alignment", "Resampled",
            "resolve_scans", "correspond_stage", "align_stage", "template_stage",
@@ -546,7 +546,8 @@ def _coverage_part(ctx: TaskContext, group: str, end_on: bool, name: str):
     axial = 0.0
     if end_on:
         # at each of the scan's own pixels (the direction depends on the pixel alone), then warped
-        along = np.abs((im["normal"] * _meridian_image(ctx.layout, ctx.size)).sum(-1))
+        nrm, mer = im["normal"], _meridian_image(ctx.layout, ctx.size)
+        along = np.abs(nrm[..., 0] * mer[..., 0] + nrm[..., 1] * mer[..., 1] + nrm[..., 2] * mer[..., 2])
         axial = np.where(wm, np.nan_to_num(warp_image(along, m, mask=im["mask"])), 0.0)
     return wm.astype(np.float64), axial
 
@@ -698,17 +699,18 @@ def resample_one(ctx: TaskContext, group: str, template: Template, extra_names, 
     present : (n,) bool
     placement : mmbuild.uv.placement.Placement
     """
-    im = load_uv_images(ctx.paths.uv_images(u.scan.name))
-    imgs = {"shape": im.shape, "texture": im.texture[:, :, :3]}
+    im = load_uv_parts(ctx.paths.uv_images(u.scan.name),
+                       ("shape", "texture", "mask", "placement") + (("extras",) if extra_names else ()))
+    imgs = {"shape": im["shape"], "texture": im["texture"][:, :, :3]}
     for k in extra_names:
-        imgs[k] = im.extras[k]
+        imgs[k] = im["extras"][k]
     m = np.load(ctx.paths.alignment_map(u.scan.name, group), allow_pickle=False)
-    vals, pres, _ = resample(m, template, imgs, mask=im.mask)
+    vals, pres, _ = resample(m, template, imgs, mask=im["mask"])
     if pres.mean() < _MIN_TEMPLATE_SHARE:
         raise InputError(u.scan.label, f"covers only {100 * pres.mean():.1f}% of the template (the other scans: "
                                        f"{100 * ctx.cfg.template.coverage:.0f}% or more of it); wrong landmarks "
                                        f"or units?")
-    return vals, pres, im.placement
+    return vals, pres, im["placement"]
 
 
 def resample_stage(ctx: StageContext, alignment: Alignment, template: Template) -> Resampled:

@@ -343,7 +343,7 @@ class Model:
         the present part of the basis as ``(k, 3p)``, when the caller has it)."""
         k = components.shape[0]
         if U is None:
-            U = np.ascontiguousarray(components[:, present, :]).reshape(k, -1)  # (k, 3p)
+            U = np.take(components, np.flatnonzero(present), axis=1).reshape(k, -1)  # (k, 3p), contiguous
         if k == 0:
             return lambda d: np.zeros(0)
         full = bool(present.all())
@@ -417,7 +417,7 @@ class Model:
         # one contiguous (k, 3p) copy of the present part of the basis, for the solver and the
         # reconstruction at every alternation below
         U_p = (self.shape_components.reshape(self.n_shape_components, -1) if p.all() else
-               np.ascontiguousarray(self.shape_components[:, p, :]).reshape(self.n_shape_components, -1))
+               np.take(self.shape_components, np.flatnonzero(p), axis=1).reshape(self.n_shape_components, -1))
         solve = self._solver(self.shape_components, self.shape_variances, p, ridge, U=U_p)
 
         def reconstruct(c):

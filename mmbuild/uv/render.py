@@ -69,18 +69,20 @@ def render_mesh(vertices: np.ndarray, faces: np.ndarray, colors: np.ndarray | No
         raise InputError("faces", f"must be (m, 3) indices into {len(v)} vertices, got shape {f.shape}")
     if colors is not None and np.shape(colors) != v.shape:
         raise InputError("colors", f"must have shape {v.shape}, got {np.shape(colors)}")
-    ok = np.isfinite(v).all(1)
-    f = f[ok[f].all(1)]
+    ok = np.isfinite(v[:, 0]) & np.isfinite(v[:, 1]) & np.isfinite(v[:, 2])
+    f = f[ok[f[:, 0]] & ok[f[:, 1]] & ok[f[:, 2]]]
     if not len(f):
         raise InputError("vertices", "no face has all its vertices")
     if rotation is not None:
         v = v @ np.asarray(rotation, dtype=np.float64).T
-    used = np.unique(f)
+    used = np.zeros(len(v), bool)
+    used[f.ravel()] = True
     lo, hi = v[used].min(0), v[used].max(0)
     span = float(max(hi[0] - lo[0], hi[1] - lo[1])) / (1.0 - 2.0 * margin)
     centre = 0.5 * (lo + hi)
-    xy = (np.nan_to_num(v[:, :2]) - centre[:2]) / span + 0.5
-    soup = UVTriangles(corners=xy[f], depth=np.nan_to_num(v[:, 2])[f], face_ids=np.arange(len(f)),
+    v = np.nan_to_num(v)
+    xy = (v[:, :2] - centre[:2]) / span + 0.5
+    soup = UVTriangles(corners=np.take(xy, f, axis=0), depth=np.take(v[:, 2], f), face_ids=np.arange(len(f)),
                        vertex_uv=np.zeros((0, 3)), fold_fraction=0.0, dropped=0, layout=None)
     own = rasteriser is None
     rast = rasteriser or UVRasteriser()
@@ -89,7 +91,7 @@ def render_mesh(vertices: np.ndarray, faces: np.ndarray, colors: np.ndarray | No
     finally:
         if own:
             rast.release()
-    n = vertex_normals(np.nan_to_num(v), f)
+    n = vertex_normals(v, f)
     nrm = interpolate(raster, f, n, fill=0.0)
     nrm /= np.maximum(np.linalg.norm(nrm, axis=2, keepdims=True), 1e-12)
     shade = 0.25 + 0.75 * np.clip(nrm @ _LIGHT, 0.0, 1.0)

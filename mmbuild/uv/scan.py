@@ -273,12 +273,9 @@ def load_uv_images(json_path) -> UVImages:
 
     json_path, meta = _read_sidecar(json_path)
     folder = json_path.parent
+    placement = _placement(json_path, meta)
     try:
         files = meta["files"]
-        pl = meta["placement"]
-        placement = Placement(np.array(pl["rotation"]), np.array(pl["translation"]),
-                              float("nan") if pl["radius"] is None else pl["radius"],
-                              pl["method"], pl["projection"])
         layout = UVLayout.from_dict(meta["layout"])
     except (KeyError, TypeError, ValueError) as exc:
         raise InputError(json_path, f"missing or malformed field ({exc})") from None
@@ -305,6 +302,15 @@ def _read_sidecar(json_path) -> tuple[Path, dict]:
         raise InputError(json_path, f"not a valid UV image sidecar ({exc})") from None
 
 
+def _placement(json_path, meta: dict) -> Placement:
+    try:
+        pl = meta["placement"]
+        return Placement(np.array(pl["rotation"]), np.array(pl["translation"]),
+                         float("nan") if pl["radius"] is None else pl["radius"], pl["method"], pl["projection"])
+    except (KeyError, TypeError, ValueError) as exc:
+        raise InputError(json_path, f"missing or malformed field ({exc})") from None
+
+
 def load_uv_parts(json_path, parts=("shape", "mask")) -> dict:
     """Some of the images of :func:`load_uv_images` (fewer files read).
 
@@ -312,22 +318,26 @@ def load_uv_parts(json_path, parts=("shape", "mask")) -> dict:
     ----------
     json_path : path-like
         The ``NAME.json`` sidecar.
-    parts : sequence of {"shape", "normal", "texture", "mask", "extras"}
+    parts : sequence of {"shape", "normal", "texture", "mask", "extras", "placement"}
 
     Returns
     -------
     dict
         ``"shape"``, ``"normal"`` ``(H, W, 3)``, ``"texture"`` ``(H, W, C)`` float32 and
         ``"mask"`` ``(H, W)`` bool, those asked for; ``"extras"``: ``{name: (H, W) float32}``
-        (empty when the scan has none).
+        (empty when the scan has none); ``"placement"``: the scan's
+        :class:`~mmbuild.uv.placement.Placement` (no image read).
     """
     from mmbuild.io import load_image
 
     json_path, meta = _read_sidecar(json_path)
     out = {}
     for part in parts:
-        if part not in ("shape", "normal", "texture", "mask", "extras"):
+        if part not in ("shape", "normal", "texture", "mask", "extras", "placement"):
             raise ValueError(f"unknown UV image part {part!r}")
+        if part == "placement":
+            out[part] = _placement(json_path, meta)
+            continue
         try:
             if part == "extras":
                 names = meta.get("extras", []) if "extra" in meta["files"] else []
