@@ -39,7 +39,7 @@ from mmbuild.uv.resample import Template, bilinear, grid_template, resample
 from mmbuild.uv.scan import load_uv_parts, unwrap_scan
 
 __all__ = ["Scan", "FaultLog", "StageContext", "Alignment", "Resampled",
-           "resolve_scans", "correspond_stage", "align_stage", "template_stage",
+           "resolve_scans", "landmarked_scan", "correspond_stage", "align_stage", "template_stage",
            "slide_stage", "resample_one", "resample_stage", "scan_subjects", "model_stage", "export_stage"]
 
 log = logging.getLogger(__name__)
@@ -160,7 +160,7 @@ def _load_checked(scan: Scan, cfg: BuildConfig, *, landmarks=None) -> TexturedMe
     return check_scan(mesh, n_landmarks=cfg.input.landmarks, units=cfg.input.units)[0]
 
 
-def _landmarked_scan(scan: Scan, cfg: BuildConfig, transferred: np.ndarray | None) -> TexturedMesh:
+def landmarked_scan(scan: Scan, cfg: BuildConfig, transferred: np.ndarray | None) -> TexturedMesh:
     """A scan as it is unwrapped: its own landmarks or the ``(L, 3)`` transferred ones, checked."""
     mesh = load_source(scan.source, landmarks=False if transferred is not None else None,
                        allow_outside=cfg.input.allow_outside_paths)
@@ -449,7 +449,7 @@ def _feature_control_points(ctx: StageContext, group, trusted, lm_px, ref_lm, tr
     rast = ctx.rasteriser or UVRasteriser()
 
     def scan(j):
-        mesh = _landmarked_scan(group[j].scan, cfg, transferred.get(names[j]))
+        mesh = landmarked_scan(group[j].scan, cfg, transferred.get(names[j]))
         images = unwrap_scan(mesh.replace(name=names[j]), projection=cfg.uv.projection, size=ctx.size,
                              layout=ctx.layout, rasteriser=rast)
         return mesh.replace(name=names[j]), images, lifted_evecs(mesh, cache_dir=paths.eigenbasis)

@@ -18,7 +18,7 @@ import numpy as np
 
 from mmbuild.align.groupwise import landmark_pixels
 from mmbuild.build.cache import hash_json, source_key
-from mmbuild.build.stages import Scan, StageContext, TaskContext, _landmarked_scan
+from mmbuild.build.stages import Scan, StageContext, TaskContext, landmarked_scan
 from mmbuild.engine import Outcome
 from mmbuild.errors import SCAN_FAULTS, InputError
 from mmbuild.io import save_npy, save_text
@@ -57,7 +57,7 @@ def _cache_state(ctx: TaskContext, scan: Scan, transferred: np.ndarray | None) -
 
 def _load(ctx: TaskContext, scan: Scan, transferred: np.ndarray | None):
     """The checked mesh and its per-vertex attributes (no GL: any thread)."""
-    mesh = _landmarked_scan(scan, ctx.cfg, transferred)
+    mesh = landmarked_scan(scan, ctx.cfg, transferred)
     attrs = dict(scan.attributes or {})
     if "curvature" in ctx.cfg.flow.channels:
         from mmbuild.geometry.curvature import curvatures
