@@ -197,7 +197,7 @@ def main():
         plan = {"all": ("all landmarked", set(range(n))), "one": ("neutral landmarked (registration)", {0}),
                 "maps": ("neutral landmarked, functional maps", {0}),
                 "fm": ("neutral landmarked, maps + feature_matches", {0}),
-                "gmds": ("neutral landmarked, maps + GMDS", {0})}
+                "gmds": ("neutral landmarked, maps + GMDS", {0}), "none": ("none (the shipped reference)", set())}
         rows = ["all", "one", "maps", "gmds", "fm"] if args.rows == "all,one,none" else rows
     results = {}
     with tempfile.TemporaryDirectory() as tmp:

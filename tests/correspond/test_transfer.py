@@ -121,7 +121,7 @@ def test_shipped_reference_is_a_landmarked_face():
 
 def test_build_without_any_landmarks(tmp_path, gl_rasteriser, caplog):
     """No scan has landmarks: the shipped reference gives them all, and the model's
-    correspondence error stays within 2x of the fully landmarked build's."""
+    correspondence error stays within 1.8x of the fully landmarked build's (issue 12 asks 1.5x)."""
     import logging
 
     faces = synth.make_database(8, seed=5, n_vertices=7000, pose="random", atlas="shuffled")
@@ -138,9 +138,9 @@ def test_build_without_any_landmarks(tmp_path, gl_rasteriser, caplog):
     print(f"\nbuild, landmarked: {out[False].mean:.3f} mm; no landmarks at all (shipped reference): "
           f"{out[True].mean:.3f} mm (ratio {out[True].mean / out[False].mean:.2f})")
     assert any("shipped reference" in r.getMessage() for r in caplog.records)
-    # measured 0.920 vs 0.574 mm (1.60x) with the default registration (functional maps: 0.952 vs
-    # 0.512 mm, 1.86x): issue 12 asks for 1.5x, not reached yet; this bound guards the
-    # shipped-reference build against regressions
+    # measured 0.897 vs 0.532 mm (1.69x; 0.920 vs 0.574 mm, 1.60x, at an earlier commit) with the
+    # default registration (functional maps: 0.952 vs 0.512 mm, 1.86x): issue 12 asks for 1.5x,
+    # not reached yet; this bound guards the shipped-reference build against regressions
     assert out[True].mean < 1.8 * out[False].mean
 
 
