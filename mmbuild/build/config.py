@@ -256,13 +256,13 @@ class FlowOptions(_Section):
     target_rounds : int
     skin_check : bool
         Run the flow only when the scans' skin detail agrees once aligned (scans of one
-        person, :func:`mmbuild.align.groupwise.texture_agreement`).
+        person, :func:`mmbuild.align.skin.texture_agreement`).
     skin_threshold : float
         Median skin-detail correlation from which the flow runs.
     same_skin : bool
         Where the skin check stops the flow (different people), still flow within each group
         of scans whose skin agrees pairwise (one person's expressions:
-        :func:`mmbuild.align.groupwise.pairwise_texture_agreement`), onto the group's mean.
+        :func:`mmbuild.align.skin.pairwise_texture_agreement`), onto the group's mean.
     same_skin_threshold : float
         Pairwise skin-detail correlation that makes two scans one person's.
     same_skin_rounds : int

@@ -21,9 +21,9 @@ from typing import Callable
 
 import numpy as np
 
-from mmbuild.align.groupwise import (TPSFailure, align_scans, estimate_landmark_noise, flow_feature,
-                                     pairwise_texture_agreement, pixels_per_mm, reference_landmarks, same_skin_groups,
-                                     texture_agreement)
+from mmbuild.align.groupwise import (TPSFailure, align_scans, estimate_landmark_noise, flow_feature, pixels_per_mm,
+                                     reference_landmarks)
+from mmbuild.align.skin import pairwise_texture_agreement, same_skin_groups, texture_agreement
 from mmbuild.align.warps import keep_where, warp_image, warp_mask
 from mmbuild.build.cache import BuildLayout, hash_json, source_key
 from mmbuild.build.config import CACHE_VERSION, BuildConfig

@@ -250,7 +250,7 @@ def test_pairwise_texture_agreement_finds_the_scans_of_one_person():
     """Scans 0 and 2 share one skin (2 carries it 1.5 px off), 1 and 3 another, 4 its own:
     the pairs of one skin correlate clearly, the others about 0, and the groups are exactly
     {0, 2} and {1, 3}."""
-    from mmbuild.align.groupwise import pairwise_texture_agreement, same_skin_groups
+    from mmbuild.align.skin import pairwise_texture_agreement, same_skin_groups
 
     size = (128, 128)
     skins = [_skin(0), _skin(1), _skin(0), _skin(1), _skin(2)]
