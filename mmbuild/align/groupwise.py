@@ -34,7 +34,8 @@ from mmbuild.uv.layout import UVLayout
 __all__ = ["landmark_pixels", "map_points", "reference_landmarks", "tps_map", "feature_control_points",
            "flow_feature", "FlowRound",
            "anchor_map", "groupwise_flow", "warp_with_map", "LandmarkNoise", "pixels_per_mm",
-           "estimate_landmark_noise", "consensus_landmarks", "AlignResult", "TPSFailure", "align_scans", "local_residual"]
+           "estimate_landmark_noise", "consensus_landmarks", "AlignResult", "TPSFailure", "align_scans",
+           "local_residual"]
 
 log = logging.getLogger(__name__)
 
@@ -721,12 +722,14 @@ def align_scans(scan_pixels: np.ndarray, ref_pixels: np.ndarray, size, load: Cal
         Anchor the flow to the trusted landmarks at all.
     flow_gate : callable, optional
         Called once after the first TPS pass (the maps are in the store); False skips the
-        flow (e.g. :func:`mmbuild.align.skin.texture_agreement` finds that the scans are of different people).
+        flow (e.g. :func:`mmbuild.align.skin.texture_agreement` finds that the scans are of
+        different people).
     same_skin : callable, optional
         Where ``flow_gate`` skips the flow: called then (the TPS maps in the store), it returns
         groups of scan indices that share a skin (one person's scans:
-        :func:`mmbuild.align.skin.pairwise_texture_agreement`, :func:`mmbuild.align.skin.same_skin_groups`), and the flow runs
-        within each group, anchored as above, onto the group's own mean.
+        :func:`mmbuild.align.skin.pairwise_texture_agreement`,
+        :func:`mmbuild.align.skin.same_skin_groups`), and the flow runs within each group,
+        anchored as above, onto the group's own mean.
     same_skin_rounds : int, optional
         Flow rounds within those groups (default ``flow_rounds``).
     local_radius : float, optional

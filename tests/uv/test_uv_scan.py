@@ -153,7 +153,8 @@ def test_save_and_load_round_trip(james, gl_rasteriser, tmp_path):
     parts = load_uv_parts(files["json"], ("mask", "extras", "normal"))
     assert sorted(parts) == ["extras", "mask", "normal"]
     assert np.array_equal(parts["mask"], back.mask) and np.array_equal(parts["normal"][m], back.normals[m])
-    assert list(parts["extras"]) == ["height"] and np.array_equal(parts["extras"]["height"], back.extras["height"], equal_nan=True)
+    assert list(parts["extras"]) == ["height"]
+    assert np.array_equal(parts["extras"]["height"], back.extras["height"], equal_nan=True)
     pl = load_uv_parts(files["json"], ("placement",))["placement"]
     assert np.array_equal(pl.rotation, back.placement.rotation) and pl.method == back.placement.method
     assert np.array_equal(pl.translation, back.placement.translation)
