@@ -68,6 +68,14 @@ REGISTER_COLOR_WEIGHT = 3.0
 #: (the same 6 scans: up to 60 / 100: 3.80 / 3.66 mm).
 REGISTER_ONLY_SCHEDULE = (3, 6, 10, 16, 24, 32, 45, 60, 80, 100)
 
+#: Smoothing of the displacement in :func:`register_landmarks` (Tikhonov weight per eigenvalue
+#: rank, :func:`mmbuild.correspond.register.register_to_scan` ``smooth``). Two samples of 11 hard ICT
+#: scans each, one ICT reference: 1e-4 / 1e-3 / 5e-3 / 1e-2 / 3e-2 / 1e-1 gave 4.92 / 4.21 / 3.83 / 3.96 /
+#: 4.51 / 5.36 mm landmark error (the second sample 1e-3 / 1e-2: 4.19 / 3.34 mm), and the dense
+#: correspondence spread over the face 4.45 -> 3.37 mm (second sample 4.21 -> 3.07 mm) from 1e-3 to 1e-2:
+#: a freer displacement lets the flat cheeks, jaw and sides slide along the scan.
+REGISTER_SMOOTH = 1e-2
+
 #: Below this share of the reference within 3 mm of the scan after the rigid search,
 #: :func:`register_landmarks` also starts from the landmarks the shipped face finds (6 hard ICT
 #: scans of a second sample: one placement 42 mm off had 0.34, the good ones 0.47-0.74).
@@ -423,7 +431,8 @@ def register_landmarks(reference: TexturedMesh, scan: TexturedMesh, *, k_basis: 
     Measured (examples/bench_no_landmarks.py ``--stage correspond``, 6 hard ICT scans with
     per-person painted skin): landmark error 3.8 mm from one ICT reference (functional maps
     5.4 mm) and 6.3 mm from the shipped synthetic face (maps: 54 mm, they do not survive the
-    difference between the two faces' extents), about 3 s per scan.
+    difference between the two faces' extents), about 3 s per scan. Since the smoothing went from
+    1e-3 to 1e-2 (``REGISTER_SMOOTH``), two samples of 11 such scans: 4.21 -> 3.96 and 4.19 -> 3.34 mm.
 
     Parameters
     ----------
@@ -469,10 +478,12 @@ def register_landmarks(reference: TexturedMesh, scan: TexturedMesh, *, k_basis: 
     regs = [register_to_scan(reference.vertices, reference.faces, basis.evecs, lm_face, lm_bary, scan.vertices,
                              scan.faces, st.apply(reference.vertices),
                              schedule=[q for q in schedule if q <= K] or [K], scale=True,
-                             ref_colors=_colors(reference), scan_colors=_colors(scan), color_weight=color_weight)
+                             smooth=REGISTER_SMOOTH, ref_colors=_colors(reference), scan_colors=_colors(scan),
+                             color_weight=color_weight)
             for st in starts]
     # of the two, the one whose landmarks agree with the shipped face's
-    reg = regs[0] if guess is None else min(regs, key=lambda r: float(np.linalg.norm(r.landmarks - guess, axis=1).mean()))
+    reg = regs[0] if guess is None else min(
+        regs, key=lambda r: float(np.linalg.norm(r.landmarks - guess, axis=1).mean()))
     if guess is not None:
         log.info("%s: doubtful placement (overlap %.2f); %s start kept", scan.name, placed.overlap,
                  "the shipped face's" if reg is regs[-1] else "its own")

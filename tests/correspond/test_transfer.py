@@ -97,9 +97,9 @@ def test_build_with_one_landmarked_reference(tmp_path, gl_rasteriser):
             assert json.loads(str(z["layout"]))["projection"] == ("cylindrical" if unl else "capsule")
     print(f"\nbuild, landmarked: {out[False].mean:.3f} mm; 1 landmarked + {len(faces) - 1} registered: "
           f"{out[True].mean:.3f} mm (ratio {out[True].mean / out[False].mean:.2f})")
-    # measured 0.928 vs 0.687 mm (1.35x) with the default registration (functional maps: 0.926 vs
-    # 0.570 mm, 1.62x, at an earlier commit); a first flow round onto the landmarked scan and a
-    # second pass from the re-read landmarks. The rest is near the landmarks, exact in the
+    # measured 0.877 vs 0.642 mm (1.37x) with the default registration (its smoothing 1e-2;
+    # functional maps: 0.926 vs 0.570 mm, 1.62x, at an earlier commit); a first flow round onto the
+    # landmarked scan and a second pass from the re-read landmarks. The rest is near the landmarks, exact in the
     # landmarked build (examples/bench_unlandmarked_build.py)
     assert out[True].mean < 1.0 and out[True].mean < 1.75 * out[False].mean
     # the transferred landmarks are cached: a re-run recomputes nothing
@@ -138,10 +138,10 @@ def test_build_without_any_landmarks(tmp_path, gl_rasteriser, caplog):
     print(f"\nbuild, landmarked: {out[False].mean:.3f} mm; no landmarks at all (shipped reference): "
           f"{out[True].mean:.3f} mm (ratio {out[True].mean / out[False].mean:.2f})")
     assert any("shipped reference" in r.getMessage() for r in caplog.records)
-    # measured 0.897 vs 0.532 mm (1.69x; 0.920 vs 0.574 mm, 1.60x, at an earlier commit) with the
-    # default registration (functional maps: 0.952 vs 0.512 mm, 1.86x): issue 12 asks for 1.5x,
-    # not reached yet; this bound guards the shipped-reference build against regressions
-    assert out[True].mean < 1.8 * out[False].mean
+    # measured 0.830 vs 0.532 mm (1.56x) with the default registration (0.897 mm, 1.69x, with its
+    # smoothing at 1e-3; functional maps: 0.952 vs 0.512 mm, 1.86x): issue 12 asks for 1.5x, not
+    # reached yet; this bound guards the shipped-reference build against regressions
+    assert out[True].mean < 1.7 * out[False].mean
 
 
 def test_feature_matches_sharpen_a_build_of_one_person(tmp_path, gl_rasteriser, caplog):
