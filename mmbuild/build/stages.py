@@ -187,7 +187,7 @@ def correspond_stage(ctx: StageContext, scans: list[Scan]) -> tuple[dict, set]:
     failed : set of str
         Names of the scans that failed here (already recorded).
     """
-    cfg, paths = ctx.cfg, ctx.paths
+    cfg = ctx.cfg
     bad = set()
     marked = {}
     for s in scans:
@@ -200,7 +200,7 @@ def correspond_stage(ctx: StageContext, scans: list[Scan]) -> tuple[dict, set]:
     if not need or cfg.correspond.mode == "off":
         return {}, bad
     from mmbuild.correspond.transfer import (CORRESPOND_VERSION, SHIPPED_REFERENCE_NAME, SPECTRAL_EVERY,
-                                             shipped_reference, transfer_to_each)
+                                             STEPPING_STONE_MIN, shipped_reference)
 
     # the reference: the first landmarked scan that loads and passes the checks; with no
     # landmarked scan at all, the reference face shipped with the package
@@ -227,6 +227,89 @@ def correspond_stage(ctx: StageContext, scans: list[Scan]) -> tuple[dict, set]:
             "k": c.k, "ortho": c.orthonormal, "refine": refine, "v": CACHE_VERSION,
             "landmarks": "barycentric", "spectral_every": list(SPECTRAL_EVERY),
             "extrinsic": c.extrinsic, "cv": CORRESPOND_VERSION}
+
+    def fault(item, exc):
+        ctx.faults.record(item[0], "correspond", exc)
+        bad.add(item[0].name)
+
+    result = {}
+    if ref is None and c.mode == "register" and len(need) >= STEPPING_STONE_MIN:
+        stone, got = _stepping_stone(ctx, ref_mesh, ckey, need, fault)
+        result.update(got)
+        if stone is not None:
+            s, ref_mesh = stone
+            ckey = {**ckey, "ref": source_key(s.source), "via": SHIPPED_REFERENCE_NAME,
+                    "ref_landmarks": hash_json(np.round(ref_mesh.landmarks, 6).tolist())}
+            ref_name = f"{s.name} (its landmarks from {SHIPPED_REFERENCE_NAME})"
+        need = [s for s in need if s.name not in result and s.name not in bad]
+    done = _transfer_cached(ctx, ref_mesh, ckey, need, fault)
+    result.update(done)
+    how = {"gmds": "functional-map + GMDS", "register": "registered"}.get(c.mode, "functional-map")
+    log.info("%s landmarks for %d scan(s) from reference %s", how, len(done), ref_name)
+    return result, bad
+
+
+def _stepping_stone(ctx: StageContext, shipped: TexturedMesh, ckey: dict, need: list, fault):
+    """With no landmarked scan: the first scan, landmarked from the shipped face, as the
+    reference for the others when it is nearer the second scan than the shipped face is
+    (:func:`mmbuild.correspond.transfer.registration_departure`; the choice is cached).
+
+    Returns
+    -------
+    stone : (Scan, TexturedMesh) or None
+        The scan and its mesh with the landmarks from the shipped face; ``None``: keep the
+        shipped face.
+    landmarks : dict[str, (L, 3) float64]
+        The first scan's landmarks from the shipped face (empty when it failed).
+    """
+    from mmbuild.correspond.transfer import register_landmarks, registration_departure
+
+    cfg, paths = ctx.cfg, ctx.paths
+    a, b = need[0], need[1]
+    got = _transfer_cached(ctx, shipped, ckey, [a], fault)
+    if a.name not in got:
+        return None, got
+    try:
+        mesh_a = _load_checked(a, cfg, landmarks=False).replace(landmarks=got[a.name])
+    except SCAN_FAULTS as exc:
+        fault((a,), exc)
+        return None, {}
+    f = paths.cache / "correspond" / "stepping-stone.json"
+    key = hash_json({**ckey, "a": source_key(a.source), "b": source_key(b.source)})
+    if f.exists() and json.loads(f.read_text()).get("key") == key:
+        use = bool(json.loads(f.read_text())["stone"])
+    else:
+        try:
+            mesh_b = _load_checked(b, cfg, landmarks=False)
+            d_ship = registration_departure(shipped, mesh_b, register_landmarks(shipped, mesh_b,
+                                                                                cache_dir=paths.eigenbasis))
+            d_stone = registration_departure(mesh_a, mesh_b, register_landmarks(mesh_a, mesh_b,
+                                                                                cache_dir=paths.eigenbasis))
+        except SCAN_FAULTS as exc:
+            log.warning("stepping stone %s not tried (%s: %s): the shipped reference for every scan", a.name,
+                        b.name, exc)
+            return None, got
+        use = d_stone < d_ship
+        log.info("registration departure onto %s: %.2f mm from the shipped reference, %.2f mm from %s: %s", b.name,
+                 d_ship, d_stone, a.name, f"{a.name} is the reference of the others" if use
+                 else "the shipped reference for every scan")
+        f.parent.mkdir(parents=True, exist_ok=True)
+        save_json(f, {"key": key, "stone": use, "departure_shipped": d_ship, "departure_stone": d_stone})
+    return ((a, mesh_a) if use else None), got
+
+
+def _transfer_cached(ctx: StageContext, ref_mesh: TexturedMesh, ckey: dict, need: list, fault) -> dict:
+    """Landmarks from ``ref_mesh`` for the scans ``need`` (read from the cache where its key
+    matches, else transferred and cached); a scan that fails is passed to ``fault``.
+
+    Returns
+    -------
+    dict[str, (L, 3) float64]
+        By scan name.
+    """
+    from mmbuild.correspond.transfer import transfer_to_each
+
+    cfg, paths, c = ctx.cfg, ctx.paths, ctx.cfg.correspond
     result, todo = {}, []
     for s in need:
         f, kf = paths.transferred_landmarks(s.name), paths.transfer_key(s.name)
@@ -236,18 +319,13 @@ def correspond_stage(ctx: StageContext, scans: list[Scan]) -> tuple[dict, set]:
         else:
             todo.append((s, key))
     if not todo:
-        return result, bad
+        return result
     if c.mode == "groupwise":
         # the whole collection at once (a cached scan is recomputed with the others)
         todo = [(s, hash_json({**ckey, "src": source_key(s.source)})) for s in need]
-
-    def fault(item, exc):
-        ctx.faults.record(item[0], "correspond", exc)
-        bad.add(item[0].name)
-
     done = transfer_to_each(ref_mesh, todo, lambda item: _load_checked(item[0], cfg, landmarks=False), k=c.k,
                             mode="pairwise" if c.mode == "gmds" else c.mode, orthonormal=c.orthonormal,
-                            refine=refine, extrinsic=c.extrinsic, gmds=c.mode == "gmds",
+                            refine=c.refine and not c.extrinsic, extrinsic=c.extrinsic, gmds=c.mode == "gmds",
                             cache_dir=paths.eigenbasis, engine=ctx.engine, on_fault=fault)
     for (s, key), tr in done:
         f = paths.transferred_landmarks(s.name)
@@ -259,9 +337,7 @@ def correspond_stage(ctx: StageContext, scans: list[Scan]) -> tuple[dict, set]:
             paths.transfer_map(s.name).unlink(missing_ok=True)
         save_text(paths.transfer_key(s.name), key)
         result[s.name] = tr.landmarks
-    how = {"gmds": "functional-map + GMDS", "register": "registered"}.get(c.mode, "functional-map")
-    log.info("%s landmarks for %d scan(s) from reference %s", how, len(done), ref_name)
-    return result, bad
+    return result
 
 
 # --------------------------------------------------------------------------------------

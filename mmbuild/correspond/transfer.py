@@ -36,7 +36,7 @@ from mmbuild.geometry.laplacian import Eigenbasis, cached_eigenbasis
 from mmbuild.mesh import TexturedMesh, closest_points
 
 __all__ = ["Spectrum", "spectrum", "lifted_evecs", "LandmarkTransfer", "transfer_landmarks", "register_landmarks",
-           "transfer_to_each", "shipped_reference", "SHIPPED_REFERENCE_NAME"]
+           "registration_departure", "transfer_to_each", "shipped_reference", "SHIPPED_REFERENCE_NAME"]
 
 log = logging.getLogger(__name__)
 
@@ -75,6 +75,15 @@ REGISTER_ONLY_SCHEDULE = (3, 6, 10, 16, 24, 32, 45, 60, 80, 100)
 #: correspondence spread over the face 4.45 -> 3.37 mm (second sample 4.21 -> 3.07 mm) from 1e-3 to 1e-2:
 #: a freer displacement lets the flat cheeks, jaw and sides slide along the scan.
 REGISTER_SMOOTH = 1e-2
+
+#: With no landmarked scan, at least this many scans to land before the build tries a stepping
+#: stone: the shipped face registered onto the first scan, then that scan, with those landmarks,
+#: onto the others, where it is nearer them than the shipped face is (:func:`registration_departure`
+#: onto the second scan). On issue 12's 20 ICT people with no landmarks (a real scan is nearer real
+#: ones than the synthetic face): spread 4.08 -> 3.36 mm, landmark error 4.87 -> 4.72 mm; on the
+#: synthetic scans, whose mean the shipped face is, always going through a scan was worse (0.830 ->
+#: 0.909 mm), which the departure test avoids.
+STEPPING_STONE_MIN = 3
 
 #: Below this share of the reference within 3 mm of the scan after the rigid search,
 #: :func:`register_landmarks` also starts from the landmarks the shipped face finds (6 hard ICT
@@ -492,6 +501,23 @@ def register_landmarks(reference: TexturedMesh, scan: TexturedMesh, *, k_basis: 
     p2p = tree.query(reg.vertices)[1].astype(np.int64)
     ids = tree.query(reg.landmarks)[1].astype(np.int64)
     return LandmarkTransfer(landmarks=reg.landmarks, vertex_ids=ids, C_rs=None, p2p_rs=p2p)
+
+
+def registration_departure(reference: TexturedMesh, scan: TexturedMesh, tr: LandmarkTransfer, *,
+                           radius: float = 30.0) -> float:
+    """How far a registration had to bend the reference: the RMS distance (mm) between the
+    reference's vertices within ``radius`` mm of its landmarks, moved by their best similarity,
+    and the scan vertices they were matched to (``tr.p2p_rs``). Small when the two faces are
+    alike up to pose and size."""
+    from mmbuild.geometry.procrustes import procrustes
+
+    X = np.asarray(reference.vertices, dtype=np.float64)
+    near = cKDTree(np.asarray(reference.landmarks, dtype=np.float64)).query(X)[0] < radius
+    if near.sum() < 10:
+        raise InputError(reference.source, f"fewer than 10 vertices within {radius} mm of its landmarks")
+    Y = np.asarray(scan.vertices, dtype=np.float64)[np.asarray(tr.p2p_rs)[near]]
+    R, s, t = procrustes(X[near], Y, scale=True)
+    return float(np.sqrt(np.mean(np.sum((s * X[near] @ R.T + t - Y) ** 2, axis=1))))
 
 
 def transfer_to_each(reference: TexturedMesh, items: list, load, *, k: int = 30, mode: str = "pairwise",

@@ -121,7 +121,7 @@ def test_shipped_reference_is_a_landmarked_face():
 
 def test_build_without_any_landmarks(tmp_path, gl_rasteriser, caplog):
     """No scan has landmarks: the shipped reference gives them all, and the model's
-    correspondence error stays within 1.8x of the fully landmarked build's (issue 12 asks 1.5x)."""
+    correspondence error stays within 1.7x of the fully landmarked build's (issue 12 asks 1.5x)."""
     import logging
 
     faces = synth.make_database(8, seed=5, n_vertices=7000, pose="random", atlas="shuffled")
@@ -142,6 +142,58 @@ def test_build_without_any_landmarks(tmp_path, gl_rasteriser, caplog):
     # smoothing at 1e-3; functional maps: 0.952 vs 0.512 mm, 1.86x): issue 12 asks for 1.5x, not
     # reached yet; this bound guards the shipped-reference build against regressions
     assert out[True].mean < 1.7 * out[False].mean
+
+
+def test_registration_departure_known_answers(faces):
+    """Zero for a similarity copy of the reference, about the bend for a bent copy."""
+    from mmbuild.correspond.transfer import LandmarkTransfer, registration_departure
+
+    ref = faces[0].mesh
+    n = ref.n_vertices
+    ident = LandmarkTransfer(landmarks=ref.landmarks, vertex_ids=np.zeros(68, np.int64), C_rs=None,
+                             p2p_rs=np.arange(n))
+    a = np.deg2rad(25.0)
+    R = np.array([[np.cos(a), 0, np.sin(a)], [0, 1, 0], [-np.sin(a), 0, np.cos(a)]])
+    moved = ref.replace(vertices=1.3 * ref.vertices @ R.T + [10.0, -40.0, 7.0])
+    assert registration_departure(ref, moved, ident) < 1e-9
+    # a bend of 4 mm along z (a rigid-free pattern: +4 mm on one side of the nose, -4 on the other)
+    x = ref.vertices[:, 0] - ref.landmarks[30, 0]
+    bent = ref.replace(vertices=ref.vertices + np.stack([0 * x, 0 * x, 4.0 * np.sign(x)], axis=1))
+    assert 2.0 < registration_departure(ref, bent, ident) < 4.0
+    with pytest.raises(ValueError, match="fewer than 10 vertices"):
+        registration_departure(ref, moved, ident, radius=1e-3)
+
+
+def test_no_landmarks_one_person_goes_through_a_stepping_stone(tmp_path, gl_rasteriser, caplog):
+    """Three unlandmarked scans of one person far from the mean face: the first, landmarked from
+    the shipped face, is nearer the others than the shipped face is, so it lands them, and they
+    then share its landmark error (same person: the second registration adds little)."""
+    import logging
+
+    rng = np.random.default_rng(7)
+    ident = synth.random_identity(rng, scale=2.5)
+    faces = [synth.make_face(identity=ident, seed=100 + i, n_vertices=6000, pose="random", atlas="shuffled",
+                             name=f"p{i}") for i in range(3)]
+    scans = [f.mesh.replace(name=f"p{i}", landmarks=None) for i, f in enumerate(faces)]
+    cfg = BuildConfig.from_dict({"uv.size": 256, "template.spacing": 2.0})
+    with caplog.at_level(logging.INFO, logger="mmbuild.build"):
+        res = build(scans, tmp_path / "b", cfg, rasteriser=gl_rasteriser)
+    assert len(res.names) == 3 and not res.failed
+    said = [r.getMessage() for r in caplog.records if "registration departure" in r.getMessage()]
+    assert said and "p0 is the reference of the others" in said[0], said
+    info = json.loads((tmp_path / "b" / "cache" / "correspond" / "stepping-stone.json").read_text())
+    assert info["stone"] and info["departure_stone"] < info["departure_shipped"]
+    err = []
+    for i, f in enumerate(faces):
+        got = np.load(tmp_path / "b" / "cache" / "correspond" / f"p{i}.landmarks.npy", allow_pickle=False)
+        err.append(f.to_canonical(got) - f.to_canonical(f.mesh.landmarks))
+    e0 = np.linalg.norm(err[0], axis=1).mean()
+    for e in err[1:]:
+        # the common part is p0's own error from the shipped face
+        assert np.linalg.norm(e - err[0], axis=1).mean() < 0.5 * e0 + 1.0
+    print(f"\nstepping stone: departure {info['departure_stone']:.2f} vs {info['departure_shipped']:.2f} mm; "
+          f"p0 landmark error {e0:.2f} mm, others from it "
+          + ", ".join(f"{np.linalg.norm(e - err[0], axis=1).mean():.2f}" for e in err[1:]) + " mm apart")
 
 
 def test_feature_matches_sharpen_a_build_of_one_person(tmp_path, gl_rasteriser, caplog):
