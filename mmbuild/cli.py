@@ -206,7 +206,8 @@ def _cmd_build(args) -> int:
 
 def _cmd_correspond(args) -> int:
     """Landmarks from the first landmarked scan (or the shipped reference) to every scan without."""
-    from mmbuild.correspond.transfer import SHIPPED_REFERENCE_NAME, shipped_reference, transfer_to_each
+    from mmbuild.correspond.transfer import (SHIPPED_REFERENCE_NAME, STEPPING_STONE_MIN, shipped_reference,
+                                             transfer_to_each)
     from mmbuild.errors import SCAN_FAULTS
     from mmbuild.io import save_landmarks, save_npy
     from mmbuild.io.checks import check_scan
@@ -246,9 +247,16 @@ def _cmd_correspond(args) -> int:
         log.info("no scan has landmarks: landmarks from the shipped reference %s", SHIPPED_REFERENCE_NAME)
     ref_label = ref_src.path.name if ref_src is not None else f"the shipped reference {SHIPPED_REFERENCE_NAME}"
     todo = [s for s in scans if s.path in marked and s is not ref_src and (args.all or not marked[s.path])]
-    done = transfer_to_each(ref, todo, lambda src: check_scan(load_source(src, landmarks=False), n_landmarks=None,
-                                                              units=None)[0],
-                            k=args.k, mode="register" if method == "register" else
+
+    def load(src):
+        return check_scan(load_source(src, landmarks=False), n_landmarks=None, units=None)[0]
+
+    first = []
+    if ref_src is None and method == "register" and len(todo) >= STEPPING_STONE_MIN:
+        ref, first, todo, via = _cli_stepping_stone(todo, load, out / "eigenbasis", skip)
+        if via is not None:
+            ref_label = f"{via} (its landmarks from {ref_label})"
+    done = first + transfer_to_each(ref, todo, load, k=args.k, mode="register" if method == "register" else
                             "groupwise" if args.groupwise else "pairwise",
                             orthonormal=args.orthonormal, refine=args.refine, gmds=method == "gmds",
                             cache_dir=out / "eigenbasis", progress=progress(not args.quiet), on_fault=skip)
@@ -265,6 +273,28 @@ def _cmd_correspond(args) -> int:
           f"{maps}point maps p2p_rs (.p2p.npy) in {out}" +
           (f"; {len(failed)} failed (see {out / 'failed.json'})" if failed else ""))
     return 0 if done or not todo else 1
+
+
+def _cli_stepping_stone(todo: list, load, cache_dir, skip):
+    """The build's stepping stone (:func:`mmbuild.correspond.transfer.stepping_stone`) for
+    ``mmbuild correspond``: returns (reference, [(src, transfer)] done, scans left, the stone's
+    name or ``None``)."""
+    from mmbuild.correspond.transfer import shipped_reference, stepping_stone, transfer_to_each
+    from mmbuild.errors import SCAN_FAULTS
+
+    shipped = shipped_reference()
+    a, b = todo[0], todo[1]
+    first = transfer_to_each(shipped, [a], load, mode="register", cache_dir=cache_dir, on_fault=skip)
+    if not first:
+        return shipped, [], todo[1:], None
+    try:
+        st = stepping_stone(load(a).replace(landmarks=first[0][1].landmarks), load(b), cache_dir=cache_dir)
+    except SCAN_FAULTS as exc:
+        log.warning("stepping stone %s not tried (%s: %s): the shipped reference for every scan", a.name, b.name, exc)
+        return shipped, first, todo[1:], None
+    log.info("registration departure onto %s: %.2f mm from the shipped reference, %.2f mm from %s", b.name,
+             st.departure_shipped, st.departure_stone, a.name)
+    return st.reference, first + [(b, st.second)], todo[2:], (a.path.name if st.used else None)
 
 
 def _cmd_fit(args) -> int:
@@ -379,7 +409,8 @@ def _cmd_morph(args) -> int:
     with UVRasteriser() as rast:
         for w, (v, c) in zip(args.weights, results):
             _write_result(out, f"morph_{w:g}", v, a.faces, c, rast)
-    print(f"{len(results)} morph(s) between {args.a.name} and {args.b.name} (weights {' '.join(f'{w:g}' for w in args.weights)})"
+    weights = " ".join(f"{w:g}" for w in args.weights)
+    print(f"{len(results)} morph(s) between {args.a.name} and {args.b.name} (weights {weights})"
           f" -> {out} (.ply + shaded .png)")
     return 0
 

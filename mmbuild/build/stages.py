@@ -222,7 +222,7 @@ def correspond_stage(ctx: StageContext, scans: list[Scan]) -> tuple[dict, set]:
                  SHIPPED_REFERENCE_NAME, ref_mesh.source, ref_mesh.n_vertices)
     ref_name = ref.name if ref is not None else SHIPPED_REFERENCE_NAME
     c = cfg.correspond
-    refine = c.refine and not c.extrinsic
+    refine = _refine(c)
     ckey = {"ref": source_key(ref.source) if ref is not None else ref_mesh.source, "mode": c.mode,
             "k": c.k, "ortho": c.orthonormal, "refine": refine, "v": CACHE_VERSION,
             "landmarks": "barycentric", "spectral_every": list(SPECTRAL_EVERY),
@@ -238,8 +238,7 @@ def correspond_stage(ctx: StageContext, scans: list[Scan]) -> tuple[dict, set]:
         result.update(got)
         if stone is not None:
             s, ref_mesh = stone
-            ckey = {**ckey, "ref": source_key(s.source), "via": SHIPPED_REFERENCE_NAME,
-                    "ref_landmarks": hash_json(np.round(ref_mesh.landmarks, 6).tolist())}
+            ckey = _stone_key(ckey, s, ref_mesh.landmarks)
             ref_name = f"{s.name} (its landmarks from {SHIPPED_REFERENCE_NAME})"
         need = [s for s in need if s.name not in result and s.name not in bad]
     done = _transfer_cached(ctx, ref_mesh, ckey, need, fault)
@@ -249,10 +248,23 @@ def correspond_stage(ctx: StageContext, scans: list[Scan]) -> tuple[dict, set]:
     return result, bad
 
 
+def _refine(c) -> bool:
+    """ZoomOut refinement of the maps: as configured, never with the extrinsic registration."""
+    return bool(c.refine and not c.extrinsic)
+
+
+def _stone_key(ckey: dict, s: Scan, landmarks: np.ndarray) -> dict:
+    """The transfer cache key of landmarks from the stepping stone ``s``."""
+    from mmbuild.correspond.transfer import SHIPPED_REFERENCE_NAME
+
+    return {**ckey, "ref": source_key(s.source), "via": SHIPPED_REFERENCE_NAME,
+            "ref_landmarks": hash_json(np.round(landmarks, 6).tolist())}
+
+
 def _stepping_stone(ctx: StageContext, shipped: TexturedMesh, ckey: dict, need: list, fault):
     """With no landmarked scan: the first scan, landmarked from the shipped face, as the
     reference for the others when it is nearer the second scan than the shipped face is
-    (:func:`mmbuild.correspond.transfer.registration_departure`; the choice is cached).
+    (:func:`mmbuild.correspond.transfer.stepping_stone`; the choice is cached).
 
     Returns
     -------
@@ -260,9 +272,10 @@ def _stepping_stone(ctx: StageContext, shipped: TexturedMesh, ckey: dict, need: 
         The scan and its mesh with the landmarks from the shipped face; ``None``: keep the
         shipped face.
     landmarks : dict[str, (L, 3) float64]
-        The first scan's landmarks from the shipped face (empty when it failed).
+        The first scan's landmarks from the shipped face (empty when it failed) and, once the
+        choice is made, the second scan's from the chosen reference (cached with its key).
     """
-    from mmbuild.correspond.transfer import register_landmarks, registration_departure
+    from mmbuild.correspond.transfer import stepping_stone
 
     cfg, paths = ctx.cfg, ctx.paths
     a, b = need[0], need[1]
@@ -276,26 +289,26 @@ def _stepping_stone(ctx: StageContext, shipped: TexturedMesh, ckey: dict, need: 
         return None, {}
     f = paths.cache / "correspond" / "stepping-stone.json"
     key = hash_json({**ckey, "a": source_key(a.source), "b": source_key(b.source)})
-    if f.exists() and json.loads(f.read_text()).get("key") == key:
-        use = bool(json.loads(f.read_text())["stone"])
-    else:
+    info = json.loads(f.read_text()) if f.exists() else {}
+    if info.get("key") != key:
         try:
-            mesh_b = _load_checked(b, cfg, landmarks=False)
-            d_ship = registration_departure(shipped, mesh_b, register_landmarks(shipped, mesh_b,
-                                                                                cache_dir=paths.eigenbasis))
-            d_stone = registration_departure(mesh_a, mesh_b, register_landmarks(mesh_a, mesh_b,
-                                                                                cache_dir=paths.eigenbasis))
+            st = stepping_stone(mesh_a, _load_checked(b, cfg, landmarks=False), cache_dir=paths.eigenbasis)
         except SCAN_FAULTS as exc:
             log.warning("stepping stone %s not tried (%s: %s): the shipped reference for every scan", a.name,
                         b.name, exc)
             return None, got
-        use = d_stone < d_ship
         log.info("registration departure onto %s: %.2f mm from the shipped reference, %.2f mm from %s: %s", b.name,
-                 d_ship, d_stone, a.name, f"{a.name} is the reference of the others" if use
-                 else "the shipped reference for every scan")
+                 st.departure_shipped, st.departure_stone, a.name,
+                 f"{a.name} is the reference of the others" if st.used else "the shipped reference for every scan")
+        info = {"key": key, "stone": st.used, "departure_shipped": st.departure_shipped,
+                "departure_stone": st.departure_stone}
         f.parent.mkdir(parents=True, exist_ok=True)
-        save_json(f, {"key": key, "stone": use, "departure_shipped": d_ship, "departure_stone": d_stone})
-    return ((a, mesh_a) if use else None), got
+        save_json(f, info)
+        # the second scan's registration from the chosen reference is its result
+        bkey = _stone_key(ckey, a, mesh_a.landmarks) if st.used else ckey
+        _save_transfer(paths, b, hash_json({**bkey, "src": source_key(b.source)}), st.second)
+        got[b.name] = st.second.landmarks
+    return ((a, mesh_a) if info["stone"] else None), got
 
 
 def _transfer_cached(ctx: StageContext, ref_mesh: TexturedMesh, ckey: dict, need: list, fault) -> dict:
@@ -325,19 +338,24 @@ def _transfer_cached(ctx: StageContext, ref_mesh: TexturedMesh, ckey: dict, need
         todo = [(s, hash_json({**ckey, "src": source_key(s.source)})) for s in need]
     done = transfer_to_each(ref_mesh, todo, lambda item: _load_checked(item[0], cfg, landmarks=False), k=c.k,
                             mode="pairwise" if c.mode == "gmds" else c.mode, orthonormal=c.orthonormal,
-                            refine=c.refine and not c.extrinsic, extrinsic=c.extrinsic, gmds=c.mode == "gmds",
+                            refine=_refine(c), extrinsic=c.extrinsic, gmds=c.mode == "gmds",
                             cache_dir=paths.eigenbasis, engine=ctx.engine, on_fault=fault)
     for (s, key), tr in done:
-        f = paths.transferred_landmarks(s.name)
-        f.parent.mkdir(parents=True, exist_ok=True)
-        save_npy(f, tr.landmarks)
-        if tr.C_rs is not None:
-            save_npy(paths.transfer_map(s.name), tr.C_rs)
-        else:
-            paths.transfer_map(s.name).unlink(missing_ok=True)
-        save_text(paths.transfer_key(s.name), key)
+        _save_transfer(paths, s, key, tr)
         result[s.name] = tr.landmarks
     return result
+
+
+def _save_transfer(paths, s: Scan, key: str, tr) -> None:
+    """Cache one scan's transferred landmarks (and map) under ``key``."""
+    f = paths.transferred_landmarks(s.name)
+    f.parent.mkdir(parents=True, exist_ok=True)
+    save_npy(f, tr.landmarks)
+    if tr.C_rs is not None:
+        save_npy(paths.transfer_map(s.name), tr.C_rs)
+    else:
+        paths.transfer_map(s.name).unlink(missing_ok=True)
+    save_text(paths.transfer_key(s.name), key)
 
 
 # --------------------------------------------------------------------------------------
@@ -388,7 +406,8 @@ def align_stage(ctx: StageContext, unwrapped: list, transferred: dict) -> Alignm
             if not (info.exists() and all(ctx.paths.alignment_map(u.scan.name, key).exists() for u in group)):
                 history, flowed = _align_group(ctx, group, trusted, lm_px, ref_lm, key, transferred)
                 save_json(info, {"flow": bool(flowed)})
-            return Alignment(group, trusted, ref_lm, key, history, bool(json.loads(info.read_text()).get("flow", False)))
+            flowed = bool(json.loads(info.read_text()).get("flow", False))
+            return Alignment(group, trusted, ref_lm, key, history, flowed)
         except _ScanFault as fault:
             ctx.faults.record(group[fault.index].scan, "align", fault.error)
             del group[fault.index]

@@ -36,7 +36,8 @@ from mmbuild.geometry.laplacian import Eigenbasis, cached_eigenbasis
 from mmbuild.mesh import TexturedMesh, closest_points
 
 __all__ = ["Spectrum", "spectrum", "lifted_evecs", "LandmarkTransfer", "transfer_landmarks", "register_landmarks",
-           "registration_departure", "transfer_to_each", "shipped_reference", "SHIPPED_REFERENCE_NAME"]
+           "registration_departure", "SteppingStone", "stepping_stone",
+           "transfer_to_each", "shipped_reference", "SHIPPED_REFERENCE_NAME"]
 
 log = logging.getLogger(__name__)
 
@@ -518,6 +519,66 @@ def registration_departure(reference: TexturedMesh, scan: TexturedMesh, tr: Land
     Y = np.asarray(scan.vertices, dtype=np.float64)[np.asarray(tr.p2p_rs)[near]]
     R, s, t = procrustes(X[near], Y, scale=True)
     return float(np.sqrt(np.mean(np.sum((s * X[near] @ R.T + t - Y) ** 2, axis=1))))
+
+
+@dataclass(frozen=True, eq=False)
+class SteppingStone:
+    """The choice of :func:`stepping_stone`.
+
+    Attributes
+    ----------
+    used : bool
+        The stone is the reference of the other scans (else the shipped face is).
+    reference : TexturedMesh
+        That reference (the stone, or :func:`shipped_reference`).
+    second : LandmarkTransfer
+        The second scan's landmarks from ``reference``.
+    departure_shipped, departure_stone : float
+        :func:`registration_departure` onto the second scan from the shipped face and from the
+        stone (mm).
+    """
+
+    used: bool
+    reference: TexturedMesh
+    second: LandmarkTransfer
+    departure_shipped: float
+    departure_stone: float
+
+
+def stepping_stone(stone: TexturedMesh, second: TexturedMesh, *, cache_dir=None) -> SteppingStone:
+    """With no landmarked scan: is a scan landmarked from the shipped face (the stone) a better
+    reference for the other scans than the shipped face itself?
+
+    Both are registered onto a second scan (:func:`register_landmarks`); the one whose
+    registration bends less (:func:`registration_departure`) wins, and its registration is the
+    second scan's result, so the choice costs one registration beyond the two scans' own. See
+    ``STEPPING_STONE_MIN`` for the measurements.
+
+    Parameters
+    ----------
+    stone : TexturedMesh
+        A scan with the landmarks the shipped face gave it (``register_landmarks(shipped_reference(), scan)``).
+    second : TexturedMesh
+        Another scan (its landmarks, if any, are not used).
+    cache_dir : path-like, optional
+        Eigenbasis cache.
+
+    Returns
+    -------
+    SteppingStone
+    """
+    if stone.landmarks is None:
+        raise InputError(stone.source, "the stone needs the landmarks the shipped face gave it")
+    shipped = shipped_reference()
+    second = second.replace(landmarks=None)
+    basis = cached_eigenbasis(shipped.vertices, shipped.faces, k=REGISTRATION_BASIS, cache_dir=cache_dir)
+    tr_ship = register_landmarks(shipped, second, basis=basis)
+    tr_stone = register_landmarks(stone, second, cache_dir=cache_dir)
+    d_ship = registration_departure(shipped, second, tr_ship)
+    d_stone = registration_departure(stone, second, tr_stone)
+    used = bool(d_stone < d_ship)
+    return SteppingStone(used=used, reference=stone if used else shipped, second=tr_stone if used else tr_ship,
+                         departure_shipped=d_ship, departure_stone=d_stone)
 
 
 def transfer_to_each(reference: TexturedMesh, items: list, load, *, k: int = 30, mode: str = "pairwise",

@@ -325,6 +325,31 @@ def test_cli_correspond_without_any_landmarks(tmp_path, capfd):
     assert "--groupwise" in capfd.readouterr().err
 
 
+def test_cli_correspond_goes_through_a_stepping_stone(tmp_path, capfd):
+    """`mmbuild correspond` with no landmark file and three scans of one person far from the mean
+    face: like the build, it lands the first scan from the shipped face and the others from that
+    scan, which say so; the others' landmarks then share the first scan's error."""
+    from mmbuild.cli import main
+    from mmbuild.io import load_landmarks, save_mesh_obj
+
+    rng = np.random.default_rng(7)
+    ident = synth.random_identity(rng, scale=2.5)
+    faces = [synth.make_face(identity=ident, seed=100 + i, n_vertices=6000, pose="random", name=f"s{i}")
+             for i in range(3)]
+    scans = tmp_path / "scans"
+    scans.mkdir()
+    for i, f in enumerate(faces):
+        save_mesh_obj(scans / f"s{i}.obj", f.mesh.replace(landmarks=None))
+    assert main(["correspond", str(scans), "-o", str(tmp_path / "out"), "-q"]) == 0
+    said = capfd.readouterr().out
+    assert "registration from s0.obj (its landmarks from the shipped reference mmbuild-mean-face) to 3 scan(s)" in said
+    err = [f.to_canonical(load_landmarks(tmp_path / "out" / f"s{i}.ljson")) - f.to_canonical(f.mesh.landmarks)
+           for i, f in enumerate(faces)]
+    e0 = np.linalg.norm(err[0], axis=1).mean()
+    for e in err[1:]:
+        assert np.linalg.norm(e - err[0], axis=1).mean() < 0.5 * e0 + 1.0
+
+
 def test_shipped_reference_registers_onto_a_real_scan_in_any_pose():
     """menpo3d's real James scan (BSD-3), its landmark file withheld and turned by 120°: the
     shipped synthetic face lands its landmarks a few mm from the hand-placed ones (measured mean
