@@ -149,6 +149,73 @@ def _area_samples(v: np.ndarray, f: np.ndarray, n: int, rng) -> np.ndarray:
     return rng.choice(len(v), size=min(int(n), int((w > 0).sum())), replace=False, p=w / w.sum())
 
 
+def _coarse_icp(P: np.ndarray, nP: np.ndarray, V: np.ndarray, nV: np.ndarray, target, R: np.ndarray,
+                t: np.ndarray, *, cap: float, iterations: int):
+    """Trimmed rigid point-to-point ICP of the points ``P`` (normals ``nP``) from ``H`` starts at
+    once (one closest-point query for all starts per iteration; the same steps as
+    :func:`rigid_placement`'s ``icp`` and ``score`` for each start).
+
+    Parameters
+    ----------
+    P, nP : (p, 3) float64
+    V, nV : (n_s, 3) float64
+        Scan vertices and normals.
+    target : (T (q,) int64, cKDTree of V[T])
+    R : (H, 3, 3) float64
+    t : (H, 3) float64
+
+    Returns
+    -------
+    R : (H, 3, 3) float64
+    t : (H, 3) float64
+    score : (H,) float64
+        Mean of ``min(d, cap)`` (``cap`` where the normals disagree) at the end.
+    """
+    T, tree = target
+    R, t = R.copy(), t.copy()
+    H, p = len(R), len(P)
+    active = np.ones(H, bool)
+
+    def closest(R, t):
+        Y = np.einsum("hij,pj->hpi", R, P) + t[:, None, :]
+        d, j = tree.query(Y.reshape(-1, 3), distance_upper_bound=4.0 * cap)
+        d, j = d.reshape(H, p), j.reshape(H, p)
+        hit = np.isfinite(d)
+        j = T[np.where(hit, j, 0)]
+        agree = hit & (np.einsum("hij,pj,hpi->hp", R, nP, nV[j]) > 0.3)
+        return d, j, agree
+
+    for _ in range(iterations):
+        d, j, agree = closest(R, t)
+        any_ = agree.any(axis=1)
+        med = np.nanmedian(np.where(agree, d, np.nan), axis=1, keepdims=True) if any_.all() else \
+            np.array([[np.median(d[h][agree[h]]) if any_[h] else cap] for h in range(H)])
+        ok = agree & (d < np.maximum(2.5 * med, 2.0))
+        n = ok.sum(axis=1)
+        active &= n >= 10
+        if not active.any():
+            break
+        w = ok / np.maximum(n, 1)[:, None]
+        Q = V[j]
+        mu_a = w @ P
+        mu_b = np.einsum("hp,hpi->hi", w, Q)
+        ac = P[None] - mu_a[:, None, :]
+        cov = np.einsum("hp,hpi,hpj->hij", w, Q - mu_b[:, None, :], ac)
+        scatter = np.einsum("hp,hpi,hpj->hij", w, ac, ac)
+        ev = np.linalg.eigvalsh(scatter[active])
+        if ((ev[:, 2] == 0.0) | (ev[:, 1] <= 1e-24 * ev[:, 2])).any():
+            raise InputError("points_a", "the points are coincident or collinear, so the rotation "
+                                         "is not determined (need >= 3 non-collinear points)")
+        U, _, Vt = np.linalg.svd(cov)
+        S = np.ones((H, 3))
+        S[np.linalg.det(U) * np.linalg.det(Vt) < 0, 2] = -1.0
+        Rn = (U * S[:, None, :]) @ Vt
+        tn = mu_b - np.einsum("hij,hj->hi", Rn, mu_a)
+        R[active], t[active] = Rn[active], tn[active]
+    d, _, agree = closest(R, t)
+    return R, t, np.where(agree, np.minimum(d, cap), cap).mean(axis=1)
+
+
 def rigid_placement(ref_vertices: np.ndarray, ref_faces: np.ndarray, scan_vertices: np.ndarray,
                     scan_faces: np.ndarray, *, samples: int = 1500, scale_range=(0.8, 1.25), cap: float = 10.0,
                     keep: int = 6, seed: int = 0) -> RigidPlacement:
@@ -159,8 +226,9 @@ def rigid_placement(ref_vertices: np.ndarray, ref_faces: np.ndarray, scan_vertic
     and the 4 proper alignments of the two point clouds' principal axes — at 5 positions
     each (the centroids matched, or the reference moved half the scan's standard deviation
     along either of its two main axes). The ``keep`` best after a coarse point-to-point
-    pass on a quarter of the samples are refined (point-to-point, then point-to-plane with
-    the scale), and the one whose reference surface lies closest to the scan wins. The scan
+    pass on a quarter of the samples (all starts at once: :func:`_coarse_icp`) are refined
+    (point-to-point, then point-to-plane with the scale), and the one whose reference surface
+    lies closest to the scan wins. The scan
     may be in any orientation and carry more (head, neck, shoulders) or less (a cropped
     forehead) than the reference; both are in millimetres, so the scale is searched only
     within ``scale_range``.
@@ -267,12 +335,11 @@ def rigid_placement(ref_vertices: np.ndarray, ref_faces: np.ndarray, scan_vertic
         starts.append(Uv.T @ D @ Ux)
     sd = sv / np.sqrt(len(T))
     shifts = [np.zeros(3)] + [sign * 0.5 * sd[a] * Uv[a] for a in (0, 1) for sign in (1.0, -1.0)]
-    found = []
-    for R0 in starts:
-        for dt in shifts:
-            fit = icp(R0, 1.0, cV + dt - R0 @ cX, coarse, scan_coarse, 8, False)
-            found.append((score(*fit, coarse, scan_coarse)[0], fit))
-    found.sort(key=lambda x: x[0])
+    R0 = np.array([R for R in starts for _ in shifts])
+    t0 = np.array([cV + dt - R @ cX for R in starts for dt in shifts])
+    Rc, tc, sc_c = _coarse_icp(X[coarse], nX[coarse], V, nV, scan_coarse, R0, t0, cap=cap, iterations=8)
+    order = np.argsort(sc_c, kind="stable")
+    found = [(float(sc_c[h]), (Rc[h], 1.0, tc[h])) for h in order]
     best = None
     for _, (R, s, t) in found[:keep]:
         fit = plane_icp(*icp(R, s, t, fine, scan_fine, 5, False), fine, scan_fine, 15)
@@ -425,7 +492,8 @@ def register_to_scan(ref_vertices: np.ndarray, ref_faces: np.ndarray, ref_evecs:
     starts = [(R, s, t)]
     corners = np.asarray(ref_faces)[lm_face]
     lm_ref = np.einsum("lc,lcd->ld", np.asarray(lm_bary, dtype=np.float64), X[corners])
-    lm_map = np.einsum("lc,lcd->ld", np.asarray(lm_bary, dtype=np.float64), np.where(ok[:, None], init, np.nan)[corners])
+    init_ok = np.where(ok[:, None], init, np.nan)
+    lm_map = np.einsum("lc,lcd->ld", np.asarray(lm_bary, dtype=np.float64), init_ok[corners])
     good = np.isfinite(lm_map).all(axis=1)
     if good.sum() >= 4:
         starts.append(tuple(procrustes(lm_ref[good], lm_map[good], scale=scale)))

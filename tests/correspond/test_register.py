@@ -112,3 +112,30 @@ def test_rigid_placement_of_a_face_on_a_larger_head_and_bad_input(two_faces):
         rigid_placement(ref.vertices, ref.faces, big[:, :2], moved.faces)
     with pytest.raises(InputError, match="scale_range"):
         rigid_placement(ref.vertices, ref.faces, big, moved.faces, scale_range=(1.1, 1.3))
+
+
+def test_coarse_icp_of_many_starts_at_once_recovers_a_known_motion(two_faces):
+    """The rigid search's batched coarse ICP: starts a few degrees or a millimetre from a known
+    rotation + translation of the scan converge to it exactly; a start far from the scan finds
+    nothing and keeps its pose, scored at ``cap`` for every point."""
+    from scipy.spatial import cKDTree
+
+    from mmbuild.correspond.register import _coarse_icp
+    from mmbuild.mesh import vertex_normals
+
+    _, scan = two_faces
+    V0 = np.asarray(scan.vertices)
+    R_true, t_true = _rotation(*np.deg2rad([10.0, -25.0, 5.0])), np.array([3.0, -4.0, 12.0])
+    V = V0 @ R_true.T + t_true
+    nV = vertex_normals(V, scan.faces)
+    rng = np.random.default_rng(0)
+    P_idx = rng.choice(len(V0), 400, replace=False)
+    P, nP = V0[P_idx], vertex_normals(V0, scan.faces)[P_idx]
+    T = np.arange(len(V))
+    starts = [R_true @ _rotation(*np.deg2rad(a)) for a in ((0, -5.0, 3.0), (0, 0, 0))]
+    R0 = np.array(starts + [R_true])
+    t0 = np.array([t_true, t_true + [0, 1.0, 0], t_true + [500.0, 0, 0]])
+    R, t, score = _coarse_icp(P, nP, V, nV, (T, cKDTree(V)), R0, t0, cap=10.0, iterations=30)
+    for h in range(2):
+        assert np.abs(R[h] - R_true).max() < 1e-9 and np.abs(t[h] - t_true).max() < 1e-9 and score[h] < 1e-9
+    assert np.array_equal(R[2], R0[2]) and np.array_equal(t[2], t0[2]) and score[2] == 10.0

@@ -302,17 +302,25 @@ def test_registration_from_the_shipped_reference(faces):
     check_transfer(res, faces, bound=REGISTER_BOUND, n_ref=ref.n_vertices)
 
 
-def test_cli_correspond_without_any_landmarks(tmp_path, capfd):
-    """`mmbuild correspond` on a folder with no landmark file: the shipped reference is
-    registered onto every scan, which gets its 68 landmarks (a few mm from the truth)."""
-    from mmbuild.cli import main
-    from mmbuild.io import load_landmarks, save_mesh_obj
+def _unlandmarked_folder(tmp_path, faces):
+    """A folder ``scans`` of OBJ files ``s{i}.obj``, the faces without their landmark files."""
+    from mmbuild.io import save_mesh_obj
 
-    faces = synth.make_database(2, seed=9, n_vertices=5000, pose="random")
     scans = tmp_path / "scans"
     scans.mkdir()
     for i, f in enumerate(faces):
         save_mesh_obj(scans / f"s{i}.obj", f.mesh.replace(landmarks=None))
+    return scans
+
+
+def test_cli_correspond_without_any_landmarks(tmp_path, capfd):
+    """`mmbuild correspond` on a folder with no landmark file: the shipped reference is
+    registered onto every scan, which gets its 68 landmarks (a few mm from the truth)."""
+    from mmbuild.cli import main
+    from mmbuild.io import load_landmarks
+
+    faces = synth.make_database(2, seed=9, n_vertices=5000, pose="random")
+    scans = _unlandmarked_folder(tmp_path, faces)
     assert main(["correspond", str(scans), "-o", str(tmp_path / "out"), "-q"]) == 0
     said = capfd.readouterr().out
     assert "registration from the shipped reference mmbuild-mean-face to 2 scan(s)" in said
@@ -330,16 +338,13 @@ def test_cli_correspond_goes_through_a_stepping_stone(tmp_path, capfd):
     face: like the build, it lands the first scan from the shipped face and the others from that
     scan, which say so; the others' landmarks then share the first scan's error."""
     from mmbuild.cli import main
-    from mmbuild.io import load_landmarks, save_mesh_obj
+    from mmbuild.io import load_landmarks
 
     rng = np.random.default_rng(7)
     ident = synth.random_identity(rng, scale=2.5)
     faces = [synth.make_face(identity=ident, seed=100 + i, n_vertices=6000, pose="random", name=f"s{i}")
              for i in range(3)]
-    scans = tmp_path / "scans"
-    scans.mkdir()
-    for i, f in enumerate(faces):
-        save_mesh_obj(scans / f"s{i}.obj", f.mesh.replace(landmarks=None))
+    scans = _unlandmarked_folder(tmp_path, faces)
     assert main(["correspond", str(scans), "-o", str(tmp_path / "out"), "-q"]) == 0
     said = capfd.readouterr().out
     assert "registration from s0.obj (its landmarks from the shipped reference mmbuild-mean-face) to 3 scan(s)" in said
