@@ -306,7 +306,7 @@ def _stepping_stone(ctx: StageContext, shipped: TexturedMesh, ckey: dict, need: 
         save_json(f, info)
         # the second scan's registration from the chosen reference is its result
         bkey = _stone_key(ckey, a, mesh_a.landmarks) if st.used else ckey
-        _save_transfer(paths, b, hash_json({**bkey, "src": source_key(b.source)}), st.second)
+        _save_transfer(paths, b, _transfer_key(bkey, b), st.second)
         got[b.name] = st.second.landmarks
     return ((a, mesh_a) if info["stone"] else None), got
 
@@ -326,7 +326,7 @@ def _transfer_cached(ctx: StageContext, ref_mesh: TexturedMesh, ckey: dict, need
     result, todo = {}, []
     for s in need:
         f, kf = paths.transferred_landmarks(s.name), paths.transfer_key(s.name)
-        key = hash_json({**ckey, "src": source_key(s.source)})
+        key = _transfer_key(ckey, s)
         if f.exists() and kf.exists() and kf.read_text() == key:
             result[s.name] = np.load(f, allow_pickle=False)
         else:
@@ -335,7 +335,7 @@ def _transfer_cached(ctx: StageContext, ref_mesh: TexturedMesh, ckey: dict, need
         return result
     if c.mode == "groupwise":
         # the whole collection at once (a cached scan is recomputed with the others)
-        todo = [(s, hash_json({**ckey, "src": source_key(s.source)})) for s in need]
+        todo = [(s, _transfer_key(ckey, s)) for s in need]
     done = transfer_to_each(ref_mesh, todo, lambda item: _load_checked(item[0], cfg, landmarks=False), k=c.k,
                             mode="pairwise" if c.mode == "gmds" else c.mode, orthonormal=c.orthonormal,
                             refine=_refine(c), extrinsic=c.extrinsic, gmds=c.mode == "gmds",
@@ -344,6 +344,11 @@ def _transfer_cached(ctx: StageContext, ref_mesh: TexturedMesh, ckey: dict, need
         _save_transfer(paths, s, key, tr)
         result[s.name] = tr.landmarks
     return result
+
+
+def _transfer_key(ckey: dict, s: Scan) -> str:
+    """The cache key of the landmarks transferred to scan ``s`` under the stage key ``ckey``."""
+    return hash_json({**ckey, "src": source_key(s.source)})
 
 
 def _save_transfer(paths, s: Scan, key: str, tr) -> None:
