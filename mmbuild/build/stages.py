@@ -232,7 +232,7 @@ def correspond_stage(ctx: StageContext, scans: list[Scan]) -> tuple[dict, set]:
         ctx.faults.record(item[0], "correspond", exc)
         bad.add(item[0].name)
 
-    result = {}
+    result, got = {}, {}
     if ref is None and c.mode == "register" and len(need) >= STEPPING_STONE_MIN:
         stone, got = _stepping_stone(ctx, ref_mesh, ckey, need, fault)
         result.update(got)
@@ -244,7 +244,8 @@ def correspond_stage(ctx: StageContext, scans: list[Scan]) -> tuple[dict, set]:
     done = _transfer_cached(ctx, ref_mesh, ckey, need, fault)
     result.update(done)
     how = {"gmds": "functional-map + GMDS", "register": "registered"}.get(c.mode, "functional-map")
-    log.info("%s landmarks for %d scan(s) from reference %s", how, len(done), ref_name)
+    log.info("%s landmarks for %d scan(s) from reference %s%s", how, len(done), ref_name,
+             f" (and {len(got)} while choosing the reference: {', '.join(got)})" if got else "")
     return result, bad
 
 

@@ -37,7 +37,9 @@ from mmbuild.geometry.laplacian import Eigenbasis, as_vertices_faces
 from mmbuild.geometry.topology import nearest_vertices
 from mmbuild.mesh import TexturedMesh
 
-__all__ = ['hks_times', 'hks', 'wks', 'vertex_texture', 'corner_pixel_coords', 'TextureICA', 'texture_ica', 'non_skin_mask', 'eye_white_mask', 'texture_edge_vertices', 'texture_edges_distance', 'normalise_columns', 'candidate_functions']
+__all__ = ['hks_times', 'hks', 'wks', 'vertex_texture', 'corner_pixel_coords', 'TextureICA', 'texture_ica',
+           'non_skin_mask', 'eye_white_mask', 'texture_edge_vertices', 'texture_edges_distance',
+           'normalise_columns', 'candidate_functions']
 
 log = logging.getLogger(__name__)
 

@@ -290,7 +290,8 @@ def gmds(X: TexturedMesh, Y: TexturedMesh, *, n_samples: int = 100, seeds=None, 
     if region is not None:
         region = np.asarray(region, bool)
         if region.shape != (X_full.n_vertices,):
-            raise InputError("region", f"must be a boolean mask of X's {X_full.n_vertices} vertices, got {region.shape}")
+            raise InputError("region",
+                             f"must be a boolean mask of X's {X_full.n_vertices} vertices, got {region.shape}")
         allowed = region[near_full]
     samples = farthest_points(vx, int(n_samples), seeds=seeds, allowed=allowed)
     N = len(samples)

@@ -19,6 +19,7 @@ face is rigidly in place, the shape itself pins the nose, lips, eyes and chin.
 from __future__ import annotations
 
 import logging
+import threading
 from dataclasses import dataclass
 
 import numpy as np
@@ -403,13 +404,48 @@ def _appearance(colors) -> np.ndarray:
     return (feat - feat.mean(axis=0)) / np.where(sd > 1e-9, sd, 1.0)
 
 
+_SHAPE_FEATURES: dict = {}
+_SHAPE_LOCK = threading.Lock()
+
+
+#: Mean curvature (1/mm) that :func:`register_to_scan`'s ``shape_weight`` is given per: that of a
+#: 50 mm sphere, about the spread of a face's curvature at 4 mm (robust standard deviation
+#: 0.019-0.024 on ICT-FaceKit scans, 0.009 on the smoother synthetic faces).
+SHAPE_UNIT = 1.0 / 50.0
+
+
+def _shape_feature(vertices: np.ndarray, faces: np.ndarray, sigma: float) -> np.ndarray:
+    """(n, 1) smoothed mean curvature in units of ``SHAPE_UNIT``, clipped at 5 (a 10 mm
+    sphere): physical units, so that the reference and the scan compare whatever their crops.
+    The last few meshes' are kept (a reference is registered onto every scan of a build)."""
+    import hashlib
+
+    from mmbuild.geometry.curvature import smoothed_mean_curvature
+
+    v = np.ascontiguousarray(vertices, dtype=np.float64)
+    f = np.ascontiguousarray(faces, dtype=np.int64)
+    key = (hashlib.blake2b(v.tobytes() + f.tobytes(), digest_size=16).hexdigest(), float(sigma))
+    with _SHAPE_LOCK:
+        hit = _SHAPE_FEATURES.get(key)
+    if hit is not None:
+        return hit
+    h = smoothed_mean_curvature(v, f, sigma=sigma)
+    out = np.clip(h / SHAPE_UNIT, -5.0, 5.0)[:, None]
+    out.setflags(write=False)
+    with _SHAPE_LOCK:
+        if len(_SHAPE_FEATURES) >= 4:
+            _SHAPE_FEATURES.pop(next(iter(_SHAPE_FEATURES)))
+        _SHAPE_FEATURES[key] = out
+    return out
+
+
 def register_to_scan(ref_vertices: np.ndarray, ref_faces: np.ndarray, ref_evecs: np.ndarray,
                      lm_face: np.ndarray, lm_bary: np.ndarray, scan_vertices: np.ndarray,
                      scan_faces: np.ndarray, init_points: np.ndarray, *, schedule=(3, 6, 10, 16, 24, 32),
                      iterations: int = 4, samples: int = 3000, rigid_iterations: int = 6, seed: int = 0,
                      smooth: float = 1e-3, scale: bool = False, margin: int = 2, ref_colors=None,
                      scan_colors=None, color_weight: float = 3.0, scan_points: int = 15000,
-                     tangential: float = 0.1) -> Registration:
+                     tangential: float = 0.1, shape_weight: float = 0.0, shape_sigma: float = 4.0) -> Registration:
     """Non-rigid registration of the reference onto a scan, started from a point map.
 
     Parameters
@@ -454,6 +490,16 @@ def register_to_scan(ref_vertices: np.ndarray, ref_faces: np.ndarray, ref_evecs:
     tangential : float
         Weight of the point-to-point term beside the point-to-plane one (which alone lets
         the surfaces slide along each other).
+    shape_weight : float
+        Millimetres per ``SHAPE_UNIT`` (1/50 per mm) of each mesh's mean curvature, smoothed
+        at ``shape_sigma`` mm (:func:`mmbuild.geometry.curvature.smoothed_mean_curvature`), as
+        a further closest-point feature (0: none): points are matched to points of like
+        curvature, so the eye corners, nose wings, lip lines and chin pull the reference
+        along the scan where position alone lets it slide. For meshes from one source: the
+        curvature of one scanner's meshes need not match another's (measured in
+        :func:`mmbuild.correspond.transfer.register_landmarks`).
+    shape_sigma : float
+        Smoothing length of that curvature (mm).
 
     Returns
     -------
@@ -470,6 +516,9 @@ def register_to_scan(ref_vertices: np.ndarray, ref_faces: np.ndarray, ref_evecs:
     use_col = ref_colors is not None and scan_colors is not None and color_weight > 0
     cX = _appearance(ref_colors) * color_weight if use_col else np.zeros((n_r, 0))
     cV = _appearance(scan_colors) * color_weight if use_col else np.zeros((len(V), 0))
+    if shape_weight > 0:
+        cX = np.hstack([cX, shape_weight * _shape_feature(X, ref_faces, shape_sigma)])
+        cV = np.hstack([cV, shape_weight * _shape_feature(V, scan_faces, shape_sigma)])
     # closest points are sought among at most ``scan_points`` scan vertices (a random
     # subset of a dense scan: the displacement is smooth, the landmarks are projected onto
     # the full surface at the end)

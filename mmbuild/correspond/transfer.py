@@ -424,7 +424,8 @@ def transfer_landmarks(reference: TexturedMesh, scans: list, *, k: int = 30, k_b
 
 def register_landmarks(reference: TexturedMesh, scan: TexturedMesh, *, k_basis: int = REGISTRATION_BASIS,
                        schedule=REGISTER_ONLY_SCHEDULE, color_weight: float = REGISTER_COLOR_WEIGHT,
-                       cache_dir=None, basis: Eigenbasis | None = None) -> LandmarkTransfer:
+                       cache_dir=None, basis: Eigenbasis | None = None,
+                       shape_weight: float = 0.0) -> LandmarkTransfer:
     """Carry the reference's landmarks to a scan by registration alone (no functional map).
 
     The reference is placed on the scan by a landmark-free search over orientations
@@ -459,6 +460,14 @@ def register_landmarks(reference: TexturedMesh, scan: TexturedMesh, *, k_basis: 
         Eigenbasis cache.
     basis : Eigenbasis, optional
         The reference's, precomputed (with at least ``max(schedule)`` pairs, else capped).
+    shape_weight : float
+        Millimetres per 1/50 mm^-1 of smoothed mean curvature as a further closest-point
+        feature (``shape_weight`` of :func:`mmbuild.correspond.register.register_to_scan`; 0:
+        none, the default). For scans from one source only: on four samples of 11 hard
+        ICT scans (seeds 12-15, scan 0 registered onto the other ten) 60 took the landmark
+        error 3.88 -> 3.45 mm and the dense spread 3.33 -> 2.99 mm, but from three ICT scans onto
+        menpo3d's real James scan 6.67 -> 10.71 mm (5: 6.59 mm), and from the shipped face onto
+        James 5.24 -> 7.4 mm: curvature from one scanner and mesh does not match another's.
 
     Returns
     -------
@@ -489,7 +498,7 @@ def register_landmarks(reference: TexturedMesh, scan: TexturedMesh, *, k_basis: 
                              scan.faces, st.apply(reference.vertices),
                              schedule=[q for q in schedule if q <= K] or [K], scale=True,
                              smooth=REGISTER_SMOOTH, ref_colors=_colors(reference), scan_colors=_colors(scan),
-                             color_weight=color_weight)
+                             color_weight=color_weight, shape_weight=shape_weight)
             for st in starts]
     # of the two, the one whose landmarks agree with the shipped face's
     reg = regs[0] if guess is None else min(

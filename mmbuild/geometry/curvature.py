@@ -7,11 +7,11 @@ from dataclasses import dataclass
 import numpy as np
 
 from mmbuild.errors import InputError
-from mmbuild.geometry.laplacian import as_vertices_faces, cotangent_laplacian, mixed_voronoi_areas
+from mmbuild.geometry.laplacian import as_vertices_faces, cotangent_laplacian, heat_smooth, mixed_voronoi_areas
 from mmbuild.geometry.topology import boundary_vertices, vertex_adjacency
 from mmbuild.mesh import vertex_normals
 
-__all__ = ['Curvatures', 'curvatures', 'log_abs']
+__all__ = ['Curvatures', 'curvatures', 'smoothed_mean_curvature', 'log_abs']
 
 
 # --------------------------------------------------------------------------- curvature
@@ -110,6 +110,40 @@ def curvatures(vertices: np.ndarray, faces: np.ndarray, *, boundary: str = "extr
     k1, k2 = H + disc, H - disc
     S = (2.0 / np.pi) * np.arctan2(k1 + k2, k1 - k2)
     return Curvatures(mean=H, gaussian=K, shape_index=S, k1=k1, k2=k2)
+
+
+def smoothed_mean_curvature(vertices: np.ndarray, faces: np.ndarray, *, sigma: float = 4.0,
+                            winsorise: float = 0.01) -> np.ndarray:
+    """Mean curvature at the scale of facial features, robust to scan noise.
+
+    :func:`curvatures`' ``H``, clipped at its ``winsorise`` and ``1 - winsorise``
+    quantiles (sub-millimetre noise makes the raw values heavy-tailed), then smoothed
+    over the surface with :func:`mmbuild.geometry.laplacian.heat_smooth` at length
+    ``sigma``. Independent of pose and, for ``sigma`` well above the edge length, of the
+    mesh's density.
+
+    Parameters
+    ----------
+    vertices : (n, 3) float64
+    faces : (m, 3) int64
+        Counter-clockwise seen from outside (convex bumps positive).
+    sigma : float
+        Smoothing length in the units of ``vertices`` (4 mm: the eye corners, nose
+        wings and lip lines stay apart).
+    winsorise : float
+        Quantile clipped at either end, in ``[0, 0.5)``.
+
+    Returns
+    -------
+    (n,) float64
+        In inverse units of ``vertices``.
+    """
+    if not 0.0 <= winsorise < 0.5:
+        raise InputError("winsorise", f"must be in [0, 0.5), got {winsorise}")
+    v, f = as_vertices_faces(vertices, faces)
+    H = curvatures(v, f).mean
+    lo, hi = np.quantile(H, [winsorise, 1.0 - winsorise])
+    return heat_smooth(v, f, np.clip(H, lo, hi), sigma=sigma)
 
 
 def log_abs(x: np.ndarray, eps: float | None = None) -> np.ndarray:

@@ -6,11 +6,11 @@ import pytest
 import trimesh
 from scipy.spatial import Delaunay, cKDTree
 
-from meshes import cylinder
+from meshes import cylinder, grid_faces
 from mmbuild.correspond.descriptors import (candidate_functions, eye_white_mask, hks, non_skin_mask, normalise_columns,
                                             texture_edges_distance, texture_ica, vertex_texture, wks)
 from mmbuild.errors import InputError
-from mmbuild.geometry.curvature import curvatures, log_abs
+from mmbuild.geometry.curvature import curvatures, log_abs, smoothed_mean_curvature
 from mmbuild.geometry.geodesics import (HeatGeodesics, boundary_distance, heat_geodesic, landmark_distances,
                                         mask_distance)
 from mmbuild.geometry.laplacian import eigenbasis
@@ -114,6 +114,24 @@ def test_cylinder_curvature_and_shape_index():
     assert np.abs(c.gaussian).max() < 0.05 / R ** 2
     raw = curvatures(v, f, boundary="raw")
     assert np.abs(raw.gaussian[~inner]).max() > 10 / R ** 2
+
+
+def test_smoothed_mean_curvature_known_answers():
+    """A sphere keeps H = 1/R; the graph z = a cos(w x) (upward normals, small slope) has
+    H = a w^2 cos(w x) / 2, which the smoothing scales by 1 / (1 + sigma^2 w^2 / 2)."""
+    v, f = icosphere(4, 50.0)
+    np.testing.assert_allclose(smoothed_mean_curvature(v, f, sigma=4.0), 1 / 50.0, rtol=0.03)
+    xs = np.linspace(0.0, 100.0, 101)
+    X, Y = np.meshgrid(xs, xs)
+    a, w, sigma = 0.3, 2 * np.pi / 25.0, 4.0
+    v = np.stack([X.ravel(), Y.ravel(), a * np.cos(w * X.ravel())], axis=1)
+    f = grid_faces(101, 101)
+    H = smoothed_mean_curvature(v, f, sigma=sigma)
+    want = a * w ** 2 / 2 * np.cos(w * v[:, 0]) / (1 + 0.5 * sigma ** 2 * w ** 2)
+    inner = (np.abs(v[:, 0] - 50) < 40) & (np.abs(v[:, 1] - 50) < 40)
+    assert np.abs(H - want)[inner].max() < 0.02 * np.abs(want).max()
+    with pytest.raises(InputError, match="winsorise"):
+        smoothed_mean_curvature(v, f, winsorise=0.5)
 
 
 def test_log_abs():

@@ -24,7 +24,8 @@ def _sheet(n, seed, radius, holes=HOLES):
     uv = np.clip(uv + rng.uniform(-0.15, 0.15, uv.shape) * h, 0, [W_, H_]) - [W_ / 2, H_ / 2]
     F = Delaunay(uv).simplices
     a = uv[F]
-    cross = (a[:, 1, 0] - a[:, 0, 0]) * (a[:, 2, 1] - a[:, 0, 1]) - (a[:, 1, 1] - a[:, 0, 1]) * (a[:, 2, 0] - a[:, 0, 0])
+    cross = ((a[:, 1, 0] - a[:, 0, 0]) * (a[:, 2, 1] - a[:, 0, 1])
+             - (a[:, 1, 1] - a[:, 0, 1]) * (a[:, 2, 0] - a[:, 0, 0]))
     cen = a.mean(1)
     rim = (np.abs(cen[:, 0]) > W_ / 2 - h) | (np.abs(cen[:, 1]) > H_ / 2 - h)
     keep = ~rim | (np.abs(cross) > 0.1 * h * h)  # no slivers along the outline

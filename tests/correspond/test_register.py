@@ -70,6 +70,30 @@ def test_registration_recovers_the_landmarks_of_a_moved_remesh(two_faces):
     assert reg.vertices.shape == ref.vertices.shape and not np.shares_memory(reg.vertices, ref.vertices)
 
 
+@pytest.mark.parametrize("dx", [8.0, 20.0])
+def test_curvature_features_pull_a_remeshed_face_into_place(two_faces, dx):
+    """The same face remeshed and moved, the start ``dx`` mm and 6° off, no colour: with its
+    smoothed mean curvature as a closest-point feature (``shape_weight``) the landmarks come to
+    a few tenths of a millimetre; position alone leaves them sliding (measured 0.27 / 0.39 mm
+    against 1.05 / 2.22 mm for dx = 8 / 20)."""
+    ref, scan = two_faces
+    R = _rotation(*np.deg2rad([15.0, 5.0, -5.0]))
+    t = np.array([10.0, -30.0, 12.0])
+    moved = scan.transformed(R, t)
+    basis = eigenbasis(ref.vertices, ref.faces, k=30)
+    _, lm_face, lm_bary = closest_points(ref.vertices, ref.faces, ref.landmarks)
+    init = (ref.vertices @ _rotation(*np.deg2rad([6.0, 0.0, 0.0])).T + [dx, 0.0, 0.0]) @ R.T + t
+    err = {}
+    for w in (0.0, 20.0):
+        reg = register_to_scan(ref.vertices, ref.faces, basis.evecs, lm_face, lm_bary, moved.vertices,
+                               moved.faces, init, schedule=(3, 6, 10, 20, 30), color_weight=0.0, shape_weight=w)
+        err[w] = np.linalg.norm(reg.landmarks - moved.landmarks, axis=1)
+    print(f"\nremeshed face from {dx:.0f} mm off: landmark error {err[20.0].mean():.2f} mm with curvature, "
+          f"{err[0.0].mean():.2f} mm without")
+    assert err[20.0].mean() < 0.6 and err[20.0].max() < 1.5
+    assert err[20.0].mean() < 0.5 * err[0.0].mean()
+
+
 @pytest.mark.parametrize("angles", [(0.0, 0.0, 0.0), (25.0, -40.0, 10.0), (90.0, 0.0, 60.0), (0.0, 180.0, 0.0),
                                     (150.0, 70.0, -120.0)])
 def test_rigid_placement_finds_any_pose_without_landmarks(two_faces, angles):

@@ -181,6 +181,9 @@ def test_no_landmarks_one_person_goes_through_a_stepping_stone(tmp_path, gl_rast
     assert len(res.names) == 3 and not res.failed
     said = [r.getMessage() for r in caplog.records if "registration departure" in r.getMessage()]
     assert said and "p0 is the reference of the others" in said[0], said
+    # the per-reference count names the two scans landmarked while the reference was chosen
+    assert any("registered landmarks for 1 scan(s) from reference p0" in r.getMessage()
+               and "(and 2 while choosing the reference: p0, p1)" in r.getMessage() for r in caplog.records)
     info = json.loads((tmp_path / "b" / "cache" / "correspond" / "stepping-stone.json").read_text())
     assert info["stone"] and info["departure_stone"] < info["departure_shipped"]
     err = []

@@ -7,9 +7,10 @@ import trimesh
 from scipy.spatial import Delaunay
 from scipy.special import jnp_zeros
 
+from meshes import grid_faces
 from mmbuild.errors import InputError
 from mmbuild.geometry.laplacian import (Eigenbasis, SPDSolver, cached_eigenbasis, connected_components,
-                                        cotangent_laplacian, cotangents, eigenbasis, largest_component,
+                                        cotangent_laplacian, cotangents, eigenbasis, heat_smooth, largest_component,
                                         mixed_voronoi_areas, submesh)
 
 
@@ -247,3 +248,37 @@ def test_input_validation():
         eigenbasis(v, f, k=500)
     with pytest.raises(InputError, match="sigma: must be negative"):
         eigenbasis(v, f, k=5, sigma=1.0)
+
+
+def test_heat_smooth_attenuates_a_plane_wave_as_backward_euler():
+    """On a 100 x 100 mm plane (1 mm grid), cos(w x) with zero slope at both edges is a Neumann
+    eigenfunction: one step of time t = sigma^2 / 2 scales it by 1 / (1 + t w^2); constants stay."""
+    xs = np.linspace(0.0, 100.0, 101)
+    X, Y = np.meshgrid(xs, xs)
+    v = np.stack([X.ravel(), Y.ravel(), np.zeros(X.size)], axis=1)
+    f = grid_faces(101, 101)
+    w = 2 * np.pi / 25.0
+    wave = np.cos(w * v[:, 0])
+    sigma = 4.0
+    out = heat_smooth(v, f, np.stack([wave, np.full(len(v), 3.0)], axis=1), sigma=sigma)
+    assert out.shape == (len(v), 2)
+    gain = 1.0 / (1.0 + 0.5 * sigma ** 2 * w ** 2)
+    np.testing.assert_allclose(out[:, 0], gain * wave, atol=0.01)
+    np.testing.assert_allclose(out[:, 1], 3.0, rtol=1e-4)
+    one = heat_smooth(v, f, wave, sigma=sigma)
+    assert one.shape == wave.shape
+    np.testing.assert_allclose(one, out[:, 0], atol=1e-6)
+    # rotating and moving the plane changes nothing (the operator is intrinsic)
+    c, s_ = np.cos(0.7), np.sin(0.7)
+    R = np.array([[1, 0, 0], [0, c, -s_], [0, s_, c]])
+    np.testing.assert_allclose(heat_smooth(v @ R.T + 5.0, f, wave, sigma=sigma), one, atol=1e-6)
+
+
+def test_heat_smooth_validation():
+    v, f = icosphere(2)
+    with pytest.raises(InputError, match=r"values: must be \(n,\) or \(n, p\)"):
+        heat_smooth(v, f, np.ones(len(v) + 1), sigma=1.0)
+    with pytest.raises(InputError, match="values: contains NaN"):
+        heat_smooth(v, f, np.full(len(v), np.nan), sigma=1.0)
+    with pytest.raises(InputError, match="sigma: must be positive"):
+        heat_smooth(v, f, np.ones(len(v)), sigma=0.0)
