@@ -49,17 +49,22 @@ def test_the_registration_similarity_fit_recovers_a_transform():
     assert s1 == 1.0
 
 
-def test_registration_recovers_the_landmarks_of_a_moved_remesh(two_faces):
-    """The same face remeshed and moved by 15° and 30 mm; the registration starts from a point
-    map that is 8 mm and 6° off and carries the landmarks to about a millimetre."""
+def _moved_remesh(two_faces, dx):
+    """The scan moved by 15° and 30 mm, the reference's 30 eigenfunctions and landmarks, and a
+    poor initial map: the reference turned 6° and shifted ``dx`` mm before the same motion."""
     ref, scan = two_faces
     R = _rotation(*np.deg2rad([15.0, 5.0, -5.0]))
     t = np.array([10.0, -30.0, 12.0])
-    moved = scan.transformed(R, t)
     basis = eigenbasis(ref.vertices, ref.faces, k=30)
     _, lm_face, lm_bary = closest_points(ref.vertices, ref.faces, ref.landmarks)
-    off = _rotation(*np.deg2rad([6.0, 0.0, 0.0]))
-    init = (ref.vertices @ off.T + [8.0, 0.0, 0.0]) @ R.T + t  # a poor initial map
+    init = (ref.vertices @ _rotation(*np.deg2rad([6.0, 0.0, 0.0])).T + [dx, 0.0, 0.0]) @ R.T + t
+    return ref, scan.transformed(R, t), basis, lm_face, lm_bary, init
+
+
+def test_registration_recovers_the_landmarks_of_a_moved_remesh(two_faces):
+    """The same face remeshed and moved by 15° and 30 mm; the registration starts from a point
+    map that is 8 mm and 6° off and carries the landmarks to about a millimetre."""
+    ref, moved, basis, lm_face, lm_bary, init = _moved_remesh(two_faces, 8.0)
     reg = register_to_scan(ref.vertices, ref.faces, basis.evecs, lm_face, lm_bary, moved.vertices,
                            moved.faces, init, schedule=(3, 6, 10, 20, 30))
     err = np.linalg.norm(reg.landmarks - moved.landmarks, axis=1)
@@ -76,13 +81,7 @@ def test_curvature_features_pull_a_remeshed_face_into_place(two_faces, dx):
     smoothed mean curvature as a closest-point feature (``shape_weight``) the landmarks come to
     a few tenths of a millimetre; position alone leaves them sliding (measured 0.27 / 0.39 mm
     against 1.05 / 2.22 mm for dx = 8 / 20)."""
-    ref, scan = two_faces
-    R = _rotation(*np.deg2rad([15.0, 5.0, -5.0]))
-    t = np.array([10.0, -30.0, 12.0])
-    moved = scan.transformed(R, t)
-    basis = eigenbasis(ref.vertices, ref.faces, k=30)
-    _, lm_face, lm_bary = closest_points(ref.vertices, ref.faces, ref.landmarks)
-    init = (ref.vertices @ _rotation(*np.deg2rad([6.0, 0.0, 0.0])).T + [dx, 0.0, 0.0]) @ R.T + t
+    ref, moved, basis, lm_face, lm_bary, init = _moved_remesh(two_faces, dx)
     err = {}
     for w in (0.0, 20.0):
         reg = register_to_scan(ref.vertices, ref.faces, basis.evecs, lm_face, lm_bary, moved.vertices,
