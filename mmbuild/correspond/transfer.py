@@ -42,7 +42,7 @@ __all__ = ["Spectrum", "spectrum", "lifted_evecs", "LandmarkTransfer", "transfer
 log = logging.getLogger(__name__)
 
 #: Bumped when the transferred landmarks change for the same inputs (build caches key on it).
-CORRESPOND_VERSION = 2
+CORRESPOND_VERSION = 3
 
 #: Every n-th HKS time and WKS energy used by the maps (see ``transfer_landmarks``).
 SPECTRAL_EVERY = (3, 10)
@@ -64,6 +64,18 @@ COLOR_WEIGHT = 6.0
 #: scans with per-person painted skin (one ICT reference), 0 / 3 / 6 mm gave 4.13 / 3.80 / 4.56 mm
 #: landmark error (brows, lashes and lips still correspond between people, the skin does not).
 REGISTER_COLOR_WEIGHT = 3.0
+
+#: Millimetres per 1/50 mm^-1 of mean curvature smoothed at 4 mm as a closest-point feature of
+#: :func:`register_landmarks` (``shape_weight`` of :func:`mmbuild.correspond.register.register_to_scan`)
+#: when the reference is one of the scans: the eye corners, nose wings, lip lines and chin pull it
+#: along the scan. Four samples of 11 hard ICT scans (seeds 12-15, scan 0 registered onto the other
+#: ten): landmark error 4.02 / 3.44 / 3.58 / 4.46 -> 3.94 / 3.04 / 3.22 / 3.60 mm (mean 3.88 -> 3.45),
+#: dense spread 3.33 -> 2.99 mm (mean); issue 12's benchmark, one landmarked: spread 3.23 -> 3.04 mm,
+#: landmark error 3.86 -> 3.66 mm; synthetic, one landmarked: 0.877 -> 0.856 mm. Not from the shipped
+#: face: curvature from one source does not match another's (from three ICT scans onto menpo3d's real
+#: James scan 6.67 -> 10.71 mm, from the shipped face onto James 5.24 -> 7.4 mm, and the benchmark
+#: with no landmarks 4.72 -> 5.87 mm when the shipped face used it too).
+REGISTER_SHAPE_WEIGHT = 60.0
 
 #: Eigenfunctions of the reference's displacement in :func:`register_landmarks`, coarse to fine
 #: (the same 6 scans: up to 60 / 100: 3.80 / 3.66 mm).
@@ -425,7 +437,7 @@ def transfer_landmarks(reference: TexturedMesh, scans: list, *, k: int = 30, k_b
 def register_landmarks(reference: TexturedMesh, scan: TexturedMesh, *, k_basis: int = REGISTRATION_BASIS,
                        schedule=REGISTER_ONLY_SCHEDULE, color_weight: float = REGISTER_COLOR_WEIGHT,
                        cache_dir=None, basis: Eigenbasis | None = None,
-                       shape_weight: float = 0.0) -> LandmarkTransfer:
+                       shape_weight: float | None = None) -> LandmarkTransfer:
     """Carry the reference's landmarks to a scan by registration alone (no functional map).
 
     The reference is placed on the scan by a landmark-free search over orientations
@@ -460,14 +472,11 @@ def register_landmarks(reference: TexturedMesh, scan: TexturedMesh, *, k_basis: 
         Eigenbasis cache.
     basis : Eigenbasis, optional
         The reference's, precomputed (with at least ``max(schedule)`` pairs, else capped).
-    shape_weight : float
+    shape_weight : float, optional
         Millimetres per 1/50 mm^-1 of smoothed mean curvature as a further closest-point
         feature (``shape_weight`` of :func:`mmbuild.correspond.register.register_to_scan`; 0:
-        none, the default). For scans from one source only: on four samples of 11 hard
-        ICT scans (seeds 12-15, scan 0 registered onto the other ten) 60 took the landmark
-        error 3.88 -> 3.45 mm and the dense spread 3.33 -> 2.99 mm, but from three ICT scans onto
-        menpo3d's real James scan 6.67 -> 10.71 mm (5: 6.59 mm), and from the shipped face onto
-        James 5.24 -> 7.4 mm: curvature from one scanner and mesh does not match another's.
+        none). Default: ``REGISTER_SHAPE_WEIGHT`` from a reference that is a scan (of the
+        same database, so from the same source), none from the shipped synthetic face.
 
     Returns
     -------
@@ -477,6 +486,8 @@ def register_landmarks(reference: TexturedMesh, scan: TexturedMesh, *, k_basis: 
     """
     from mmbuild.correspond.register import register_to_scan, rigid_placement
 
+    if shape_weight is None:
+        shape_weight = 0.0 if reference.name == SHIPPED_REFERENCE_NAME else REGISTER_SHAPE_WEIGHT
     if reference.landmarks is None:
         raise InputError(reference.source, "the reference needs landmarks to transfer")
     if basis is None:

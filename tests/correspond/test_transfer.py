@@ -97,7 +97,8 @@ def test_build_with_one_landmarked_reference(tmp_path, gl_rasteriser):
             assert json.loads(str(z["layout"]))["projection"] == ("cylindrical" if unl else "capsule")
     print(f"\nbuild, landmarked: {out[False].mean:.3f} mm; 1 landmarked + {len(faces) - 1} registered: "
           f"{out[True].mean:.3f} mm (ratio {out[True].mean / out[False].mean:.2f})")
-    # measured 0.877 vs 0.642 mm (1.37x) with the default registration (its smoothing 1e-2;
+    # measured 0.856 vs 0.642 mm (1.33x) with the default registration (0.877 mm before its curvature
+    # feature; its smoothing 1e-2;
     # functional maps: 0.926 vs 0.570 mm, 1.62x, at an earlier commit); a first flow round onto the
     # landmarked scan and a second pass from the re-read landmarks. The rest is near the landmarks, exact in the
     # landmarked build (examples/bench_unlandmarked_build.py)
