@@ -107,15 +107,15 @@ def _correspond_rows(rows, base, n_vertices, repeats):
     from mmbuild.correspond.fmaps.pairwise import descriptor_coefficients, pairwise_map
     from mmbuild.correspond.fmaps.pointmaps import p2p_from_fmap
     from mmbuild.correspond.fmaps.refine import zoomout
-    from mmbuild.correspond.transfer import register_landmarks, spectrum, transfer_landmarks
+    from mmbuild.correspond.transfer import REGISTRATION_BASIS, register_landmarks, spectrum, transfer_landmarks
     from mmbuild.datasets.synth.faces import make_database
-    from mmbuild.geometry.laplacian import eigenbasis
+    from mmbuild.geometry.laplacian import cached_eigenbasis
 
-    faces = make_database(2, seed=5, n_vertices=n_vertices, pose="random", atlas="shuffled")
+    faces = make_database(3, seed=5, n_vertices=n_vertices, pose="random", atlas="shuffled")
     meshes = [f.mesh for f in faces]
     n = meshes[0].n_vertices
     t = time.perf_counter()
-    specs = [spectrum(m) for m in meshes]
+    specs = [spectrum(m) for m in meshes[:2]]
     _row(rows, "LB basis k=60 + all candidate functions, per scan", n, "",
          (time.perf_counter() - t) / 2, base)
     (b1, F1), (b2, F2) = ((sp.basis, sp.F) for sp in specs)
@@ -139,10 +139,25 @@ def _correspond_rows(rows, base, n_vertices, repeats):
          _median_time(lambda: groupwise_maps(evals, coefs, k=30, orthonormal=True), 1), base)
     _row(rows, "landmark transfer to one scan (maps + ZoomOut + landmarks)", n, "", _median_time(
         lambda: transfer_landmarks(meshes[0], [meshes[1].replace(landmarks=None)], spectra=specs), 1), base)
-    ref_basis = eigenbasis(meshes[0].vertices, meshes[0].faces, k=100)
+    tmp = tempfile.TemporaryDirectory()
+    ref_basis = cached_eigenbasis(meshes[0].vertices, meshes[0].faces, k=REGISTRATION_BASIS, cache_dir=tmp.name)
     _row(rows, "landmark transfer to one scan by registration (rigid search + registration)", n, "",
          _median_time(lambda: register_landmarks(meshes[0], meshes[1].replace(landmarks=None), basis=ref_basis), 1),
          base)
+    # two scans in turn, then at once in two threads (the build's way on a 2-core machine)
+    from mmbuild.correspond import register
+    from mmbuild.correspond.transfer import transfer_to_each
+    from mmbuild.engine import LocalEngine
+
+    free = [m.replace(landmarks=None) for m in meshes[1:]]
+    for threads in (1, 2):
+        register._SHAPE_FEATURES.clear()  # each run computes the scans' curvature afresh
+        t = time.perf_counter()
+        transfer_to_each(meshes[0], free, lambda m: m, mode="register", cache_dir=tmp.name,
+                         engine=LocalEngine(threads=threads))
+        _row(rows, f"registration of 2 scans, {threads} thread(s), per scan", n, "",
+             (time.perf_counter() - t) / len(free), base)
+    tmp.cleanup()
     try:
         from pyFM.functional import FunctionalMapping
         from pyFM.mesh import TriMesh

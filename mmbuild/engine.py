@@ -58,25 +58,51 @@ class LocalEngine:
     Parameters
     ----------
     progress : callable, optional
-        ``progress(iterable, desc=...)``: a progress bar per stage.
+        ``progress(iterable, desc=..., total=...)``: a progress bar per stage.
+    threads : int, optional
+        Threads for the maps whose caller marks them ``threaded`` (default: the number of
+        cores).
     """
 
     workers = 1
 
-    def __init__(self, progress: Callable | None = None):
+    def __init__(self, progress: Callable | None = None, *, threads: int | None = None):
+        import os
+
         self.bar = progress or _identity_bar
+        self.threads = int(threads) if threads is not None else (os.cpu_count() or 1)
+        if self.threads < 1:
+            raise InputError("threads", f"must be at least 1, got {threads}")
 
     def map(self, fn: Callable, items: Iterable, *, desc: str | None = None) -> list:
         return [fn(x) for x in self.bar(list(items), desc=desc)]
 
-    def try_map(self, fn: Callable, items: Iterable, *, desc: str | None = None, faults=SCAN_FAULTS) -> list:
-        out = []
-        for x in self.bar(list(items), desc=desc):
+    def try_map(self, fn: Callable, items: Iterable, *, desc: str | None = None, faults=SCAN_FAULTS,
+                threaded: bool = False) -> list:
+        """An :class:`Outcome` per item, in order.
+
+        ``threaded``: ``fn`` is thread-safe and spends its time where Python's lock is released
+        (NumPy, k-d tree queries), so the items run in ``threads`` threads, with BLAS held to one
+        thread meanwhile (measured: two registrations at once on two cores take half the time
+        of one after the other with BLAS on both cores).
+        """
+        items = list(items)
+
+        def one(x):
             try:
-                out.append(Outcome(fn(x)))
+                return Outcome(fn(x))
             except faults as exc:
-                out.append(Outcome(error=exc))
-        return out
+                return Outcome(error=exc)
+
+        n = min(self.threads, len(items)) if threaded else 1
+        if n <= 1:
+            return [one(x) for x in self.bar(items, desc=desc)]
+        from concurrent.futures import ThreadPoolExecutor
+
+        from threadpoolctl import threadpool_limits
+
+        with threadpool_limits(1), ThreadPoolExecutor(n, thread_name_prefix="mmbuild") as pool:
+            return list(self.bar(pool.map(one, items), desc=desc, total=len(items)))
 
     def total(self, fn: Callable, items: Iterable, *, desc: str | None = None):
         acc = None
@@ -129,7 +155,10 @@ class DaskEngine:
         self._wait(futures, desc)
         return [f.result() for f in futures]  # the first failure in item order is raised
 
-    def try_map(self, fn: Callable, items: Iterable, *, desc: str | None = None, faults=SCAN_FAULTS) -> list:
+    def try_map(self, fn: Callable, items: Iterable, *, desc: str | None = None, faults=SCAN_FAULTS,
+                threaded: bool = False) -> list:
+        """An :class:`Outcome` per item, in order (``threaded`` is ignored: the workers are
+        single-threaded processes)."""
         futures = self._submit(fn, items)
         self._wait(futures, desc)
         out = []

@@ -13,7 +13,8 @@ def test_quick_bench_prints_every_stage():
     for needle in ("rasterise + read back", "whole unwrap of one scan", "flow per scan per round",
                    "LB basis k=60 + all candidate functions", "pairwise map 30x30", "point-to-point",
                    "groupwise maps over 10 scans", "landmark transfer to one scan",
-                   "landmark transfer to one scan by registration"):
+                   "landmark transfer to one scan by registration", "registration of 2 scans, 1 thread",
+                   "registration of 2 scans, 2 thread"):
         assert any(needle in s for s in stages), f"no row for {needle!r}"
     for r in rows:
         # the cells are numbers; their size depends on the machine's load and is never asserted

@@ -648,9 +648,9 @@ def transfer_to_each(reference: TexturedMesh, items: list, load, *, k: int = 30,
             raise exc
         on_fault(item, exc)
 
-    def per_scan(step, desc):
+    def per_scan(step, desc, threaded=False):
         done = []
-        for item, out in zip(items, eng.try_map(step, items, desc=desc)):
+        for item, out in zip(items, eng.try_map(step, items, desc=desc, threaded=threaded)):
             if out.ok:
                 done.append((item, out.value))
             else:
@@ -659,7 +659,8 @@ def transfer_to_each(reference: TexturedMesh, items: list, load, *, k: int = 30,
 
     if mode == "register":
         basis = cached_eigenbasis(reference.vertices, reference.faces, k=REGISTRATION_BASIS, cache_dir=cache_dir)
-        return per_scan(partial(_register_one, reference, basis, load), "correspond: registration")
+        # (thread-safe, and NumPy and k-d tree queries release Python's lock: a scan per core)
+        return per_scan(partial(_register_one, reference, basis, load), "correspond: registration", threaded=True)
     ref_spec = spectrum(reference, cache_dir=cache_dir)
     if mode == "groupwise":
         loaded = eng.try_map(partial(_load_with_spectrum, load, cache_dir), items, desc="correspond: spectra")

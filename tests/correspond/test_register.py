@@ -158,7 +158,16 @@ def test_coarse_icp_of_many_starts_at_once_recovers_a_known_motion(two_faces):
     starts = [R_true @ _rotation(*np.deg2rad(a)) for a in ((0, -5.0, 3.0), (0, 0, 0))]
     R0 = np.array(starts + [R_true])
     t0 = np.array([t_true, t_true + [0, 1.0, 0], t_true + [500.0, 0, 0]])
-    R, t, score = _coarse_icp(P, nP, V, nV, (T, cKDTree(V)), R0, t0, cap=10.0, iterations=30)
+    R, t, score, kept = _coarse_icp(P, nP, V, nV, (T, cKDTree(V)), R0, t0, cap=10.0, iterations=30)
     for h in range(2):
         assert np.abs(R[h] - R_true).max() < 1e-9 and np.abs(t[h] - t_true).max() < 1e-9 and score[h] < 1e-9
     assert np.array_equal(R[2], R0[2]) and np.array_equal(t[2], t0[2]) and score[2] == 10.0
+    assert np.array_equal(kept, [0, 1, 2])
+    # successive halving: after one iteration only the two best starts go on (the far one,
+    # scored at cap, is dropped) and they reach the same pose as without pruning
+    R2, t2, score2, kept2 = _coarse_icp(P, nP, V, nV, (T, cKDTree(V)), R0[::-1], t0[::-1], cap=10.0, iterations=30,
+                                        survivors=2, prune_after=1)
+    assert np.array_equal(kept2, [1, 2])
+    np.testing.assert_allclose(R2, R[1::-1], atol=1e-9)
+    np.testing.assert_allclose(t2, t[1::-1], atol=1e-9)
+    assert (score2 < 1e-9).all()

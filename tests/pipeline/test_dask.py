@@ -76,6 +76,43 @@ def test_engine_sums_as_a_tree_and_keeps_item_order():
     assert isinstance(start_engine(workers=1), LocalEngine)
 
 
+def test_a_threaded_map_runs_items_at_once_in_order_with_blas_on_one_thread():
+    """``try_map(threaded=True)``: two items meet at a barrier (only possible when they run at
+    the same time), BLAS runs on one thread inside, results keep the item order, a scan's fault
+    is an outcome, any other error is raised, and the bar is told the total."""
+    import threading
+
+    from threadpoolctl import threadpool_info
+
+    from mmbuild.errors import InputError
+
+    meet = threading.Barrier(2, timeout=120)
+    bars = []
+
+    def bar(it, **kw):
+        bars.append(kw)
+        return it
+
+    def task(i):
+        if i == 3:
+            raise InputError(f"scan{i}", "unreadable")
+        if i < 2:
+            meet.wait()
+        return i * i, max((p["num_threads"] for p in threadpool_info() if p["user_api"] == "blas"), default=1)
+
+    eng = LocalEngine(bar, threads=2)
+    out = eng.try_map(task, range(5), desc="x", threaded=True)
+    assert [o.ok for o in out] == [True, True, True, False, True]
+    assert [o.value[0] for o in out if o.ok] == [0, 1, 4, 16]
+    assert all(o.value[1] == 1 for o in out if o.ok)
+    assert "scan3" in str(out[3].error) and bars == [{"desc": "x", "total": 5}]
+    with pytest.raises(ZeroDivisionError):
+        eng.try_map(lambda i: 1 / i, [1, 0], threaded=True)
+    assert [o.value for o in LocalEngine(threads=1).try_map(lambda i: -i, range(3), threaded=True)] == [0, -1, -2]
+    with pytest.raises(InputError, match="threads"):
+        LocalEngine(threads=0)
+
+
 def test_the_default_engine_is_this_process_on_two_cores(monkeypatch):
     import os
 
