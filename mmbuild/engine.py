@@ -14,6 +14,7 @@ workers share.
 from __future__ import annotations
 
 import logging
+import os
 from dataclasses import dataclass
 from typing import Callable, Iterable
 
@@ -67,8 +68,6 @@ class LocalEngine:
     workers = 1
 
     def __init__(self, progress: Callable | None = None, *, threads: int | None = None):
-        import os
-
         self.bar = progress or _identity_bar
         self.threads = int(threads) if threads is not None else (os.cpu_count() or 1)
         if self.threads < 1:
@@ -229,8 +228,6 @@ def start_engine(*, workers: int | None = None, scheduler: str | None = None,
         folder).
     progress : callable, optional
     """
-    import os
-
     if scheduler is None:
         cores = os.cpu_count() or 1
         n = int(workers) if workers is not None else (cores if cores > IN_PROCESS_CORES else 1)

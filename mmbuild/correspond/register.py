@@ -156,7 +156,7 @@ def _area_samples(v: np.ndarray, f: np.ndarray, n: int, rng) -> np.ndarray:
 
 
 def _coarse_icp(P: np.ndarray, nP: np.ndarray, V: np.ndarray, nV: np.ndarray, target, R: np.ndarray,
-                t: np.ndarray, *, cap: float, iterations: int, survivors: int | None = None, prune_after: int = 3):
+                t: np.ndarray, *, cap: float, iterations: int, survivors: int | None = None, prune_after: int = 2):
     """Trimmed rigid point-to-point ICP of the points ``P`` (normals ``nP``) from ``H`` starts at
     once (one closest-point query for all starts per iteration; the same steps as
     :func:`rigid_placement`'s ``icp`` and ``score`` for each start).
@@ -200,10 +200,13 @@ def _coarse_icp(P: np.ndarray, nP: np.ndarray, V: np.ndarray, nV: np.ndarray, ta
         agree = hit & (np.einsum("hij,pj,hpi->hp", R, nP, nV[j]) > 0.3)
         return d, j, agree
 
+    def score(d, agree):
+        return np.where(agree, np.minimum(d, cap), cap).mean(axis=1)
+
     for it in range(iterations):
         d, j, agree = closest(R, t)
         if survivors is not None and it == prune_after and survivors < H:
-            best = np.sort(np.argsort(np.where(agree, np.minimum(d, cap), cap).mean(axis=1), kind="stable")[:survivors])
+            best = np.sort(np.argsort(score(d, agree), kind="stable")[:survivors])
             R, t, active, kept, d, j, agree = R[best], t[best], active[best], kept[best], d[best], j[best], agree[best]
             H = len(best)
         any_ = agree.any(axis=1)
@@ -232,7 +235,7 @@ def _coarse_icp(P: np.ndarray, nP: np.ndarray, V: np.ndarray, nV: np.ndarray, ta
         tn = mu_b - np.einsum("hij,hj->hi", Rn, mu_a)
         R[active], t[active] = Rn[active], tn[active]
     d, _, agree = closest(R, t)
-    return R, t, np.where(agree, np.minimum(d, cap), cap).mean(axis=1), kept
+    return R, t, score(d, agree), kept
 
 
 def rigid_placement(ref_vertices: np.ndarray, ref_faces: np.ndarray, scan_vertices: np.ndarray,
@@ -359,7 +362,7 @@ def rigid_placement(ref_vertices: np.ndarray, ref_faces: np.ndarray, scan_vertic
     R0 = np.array([R for R in starts for _ in shifts])
     t0 = np.array([cV + dt - R @ cX for R in starts for dt in shifts])
     Rc, tc, sc_c, _ = _coarse_icp(X[coarse], nX[coarse], V, nV, scan_coarse, R0, t0, cap=cap, iterations=8,
-                                  survivors=PLACEMENT_SURVIVORS, prune_after=2)
+                                  survivors=PLACEMENT_SURVIVORS)
     # the ``keep`` best distinct poses (starts that converged to one pose are refined once)
     found = []
     for h in np.argsort(sc_c, kind="stable"):
