@@ -25,12 +25,16 @@ stage per scan that needed it.
 landmarked) with the default registration, with functional maps (``correspond.mode =
 "pairwise"``), with maps + GMDS (``"gmds"``) and with maps + ``feature_matches``.
 ``--stage correspond`` measures the landmark transfer alone (no build: faster, for iterating;
-``--method fmaps`` for the maps).
+``--method fmaps`` for the maps). ``--stage speed`` times issue 12's speed target: the whole
+correspondence stage of a build (loading the OBJ files included) on scans of 48k-60k vertices,
+with both cores and with one. Seconds are also given in units of a fixed workload timed in the
+same process (``machine_baseline``), since a shared machine's speed varies by 1.5x from hour to hour.
 
     python examples/bench_no_landmarks.py                    # 20 people, 1024²
     python examples/bench_no_landmarks.py --quick            # 6 people, 512²
     python examples/bench_no_landmarks.py --quick --stage correspond
     python examples/bench_no_landmarks.py --person --quick
+    python examples/bench_no_landmarks.py --stage speed --n 6
 """
 
 from __future__ import annotations
@@ -46,6 +50,17 @@ import numpy as np
 
 from mmbuild.build import BuildConfig, build  # noqa: E402
 from mmbuild.datasets import ict
+
+
+def machine_baseline(repeats: int = 7) -> float:
+    """Seconds of a fixed workload (sorting 2M random doubles), the median of ``repeats``."""
+    x = np.random.default_rng(0).random(2_000_000)
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        np.sort(x)
+        times.append(time.perf_counter() - t0)
+    return float(np.median(times))
 
 
 def random_rigid(rng: np.random.Generator, *, max_deg: float = 20.0, max_shift: float = 50.0):
@@ -117,9 +132,11 @@ def run_build(scans, truths, root: Path, cfg: BuildConfig, keep: set):
     """Build with the landmarks of the scans in ``keep`` only; returns the numbers of one row."""
     sc = [m.replace(landmarks=m.landmarks if i in keep else None) for i, m in enumerate(scans)]
     attrs = [t.attributes() for t in truths]
+    b0 = machine_baseline()
     t0 = time.perf_counter()
     res = build(sc, root, cfg, attributes=attrs)
     wall = time.perf_counter() - t0
+    base = (b0 + machine_baseline()) / 2
     e = ict.correspondence_error(res)
     free = {m.name: m.landmarks for i, m in enumerate(scans) if i not in keep} or \
         {m.name: m.landmarks for m in scans}
@@ -128,7 +145,7 @@ def run_build(scans, truths, root: Path, cfg: BuildConfig, keep: set):
     return {"spread_mean": e.mean, "spread_p95": e.p95, "lm_mean": float(np.nanmean(le)),
             "lm_p95": float(np.nanpercentile(le, 95)),
             "s_per_scan": res.timings["correspond"] / n_free if n_free else 0.0, "wall": wall,
-            "n_free": n_free}
+            "n_free": n_free, "baseline": base}
 
 
 def correspond_only(scans, args):
@@ -160,6 +177,36 @@ def correspond_only(scans, args):
         print(f"| {label} | {E.mean():.2f} / {np.percentile(E, 95):.2f} | {per} | {secs:.1f} |")
 
 
+def speed(data, args):
+    """Issue 12's speed target: the correspondence stage of a build without landmarks (one
+    landmarked reference, the others loaded from OBJ files and registered) per 48k-60k-vertex scan."""
+    from mmbuild.correspond import transfer as correspond
+    from mmbuild.engine import LocalEngine
+    from mmbuild.io.meshes import load_mesh
+    from mmbuild.io.obj import save_mesh_obj
+
+    n = args.n or 6
+    made = hard_scans(data, n + 1, seed=args.seed, texture_size=1024, v_range=(48000, 60000))
+    ref, scans = made[0][0], [m.replace(landmarks=None) for m, _ in made[1:]]
+    correspond.registration_basis(ref)  # the reference's eigenpairs, once (a build's first step)
+    rows = []
+    with tempfile.TemporaryDirectory() as tmp:
+        paths = [save_mesh_obj(Path(tmp) / f"{m.name}.obj", m) for m in scans]
+        for threads in (2, 1):
+            b0 = machine_baseline()
+            t0 = time.perf_counter()
+            correspond.transfer_to_each(ref, paths, load_mesh, mode="register", engine=LocalEngine(threads=threads))
+            secs = (time.perf_counter() - t0) / n
+            base = (b0 + machine_baseline()) / 2
+            rows.append((threads, secs, base))
+    print(f"\ncorrespondence stage per scan, {n} scans of {', '.join(str(m.n_vertices) for m in scans)} vertices "
+          f"(loading included), reference of {ref.n_vertices} vertices")
+    print("| threads | s per scan | in baselines (sorting 2M doubles: ms) |")
+    print("|---|---|---|")
+    for threads, secs, base in rows:
+        print(f"| {threads} | {secs:.2f} | {secs / base:.0f} ({1000 * base:.0f} ms) |")
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--n", type=int, default=None, help="scans (default 20, quick 6)")
@@ -167,7 +214,7 @@ def main():
     ap.add_argument("--quick", action="store_true")
     ap.add_argument("--seed", type=int, default=12)
     ap.add_argument("--person", action="store_true", help="8 expressions of one person instead")
-    ap.add_argument("--stage", choices=("build", "correspond"), default="build")
+    ap.add_argument("--stage", choices=("build", "correspond", "speed"), default="build")
     ap.add_argument("--rows", default="all,one,none")
     ap.add_argument("--method", choices=("register", "fmaps"), default="register",
                     help="--stage correspond: register_landmarks or transfer_landmarks (functional maps)")
@@ -180,6 +227,8 @@ def main():
     if not ict.DEFAULT.is_file():
         print(f"ICT-FaceKit data not found at {ict.DEFAULT} (see ../shared/data/README.md); skipped")
         return
+    if args.stage == "speed":
+        return speed(ict.load_ict(ict.DEFAULT), args)
     n = args.n or (8 if args.person else (6 if args.quick else 20))
     size = args.size or (512 if args.quick else 1024)
     data = ict.load_ict(ict.DEFAULT)
@@ -214,13 +263,14 @@ def main():
     what = "8 expressions of one ICT person" if args.person else f"{n} ICT-FaceKit people"
     print(f"\n{what}, 8k-60k vertices, ≤20° any axis + ≤50 mm, 0.1-0.3 mm noise, per-person tone, {size}²")
     print("| landmarks | spread mean / p95 (mm) | landmark error after build mean / p95 (mm) | "
-          "correspondence s per scan |")
+          "correspondence s per scan (in baselines of sorting 2M doubles) |")
     print("|---|---|---|---|")
     base = results.get("all landmarked")
     for label, r in results.items():
         ratio = f" ({r['spread_mean'] / base['spread_mean']:.2f}×)" if base and r is not base else ""
         print(f"| {label} | {r['spread_mean']:.2f} / {r['spread_p95']:.2f}{ratio} | {r['lm_mean']:.2f} / "
-              f"{r['lm_p95']:.2f} | {r['s_per_scan']:.1f} ({r['n_free']} scans) |")
+              f"{r['lm_p95']:.2f} | {r['s_per_scan']:.1f} ({r['n_free']} scans; "
+              f"{r['s_per_scan'] / r['baseline']:.0f} × {1000 * r['baseline']:.0f} ms) |")
 
 
 if __name__ == "__main__":

@@ -107,9 +107,8 @@ def _correspond_rows(rows, base, n_vertices, repeats):
     from mmbuild.correspond.fmaps.pairwise import descriptor_coefficients, pairwise_map
     from mmbuild.correspond.fmaps.pointmaps import p2p_from_fmap
     from mmbuild.correspond.fmaps.refine import zoomout
-    from mmbuild.correspond.transfer import REGISTRATION_BASIS, register_landmarks, spectrum, transfer_landmarks
+    from mmbuild.correspond.transfer import register_landmarks, registration_basis, spectrum, transfer_landmarks
     from mmbuild.datasets.synth.faces import make_database
-    from mmbuild.geometry.laplacian import cached_eigenbasis
 
     faces = make_database(3, seed=5, n_vertices=n_vertices, pose="random", atlas="shuffled")
     meshes = [f.mesh for f in faces]
@@ -140,7 +139,7 @@ def _correspond_rows(rows, base, n_vertices, repeats):
     _row(rows, "landmark transfer to one scan (maps + ZoomOut + landmarks)", n, "", _median_time(
         lambda: transfer_landmarks(meshes[0], [meshes[1].replace(landmarks=None)], spectra=specs), 1), base)
     tmp = tempfile.TemporaryDirectory()
-    ref_basis = cached_eigenbasis(meshes[0].vertices, meshes[0].faces, k=REGISTRATION_BASIS, cache_dir=tmp.name)
+    ref_basis = registration_basis(meshes[0], cache_dir=tmp.name)
     _row(rows, "landmark transfer to one scan by registration (rigid search + registration)", n, "",
          _median_time(lambda: register_landmarks(meshes[0], meshes[1].replace(landmarks=None), basis=ref_basis), 1),
          base)

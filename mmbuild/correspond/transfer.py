@@ -19,7 +19,9 @@ matched to vertex ``i`` of the reference.
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import logging
+import threading
 from dataclasses import dataclass
 from functools import lru_cache
 
@@ -36,13 +38,14 @@ from mmbuild.geometry.laplacian import Eigenbasis, cached_eigenbasis
 from mmbuild.mesh import TexturedMesh, closest_points
 
 __all__ = ["Spectrum", "spectrum", "lifted_evecs", "LandmarkTransfer", "transfer_landmarks", "register_landmarks",
-           "registration_departure", "SteppingStone", "stepping_stone",
+           "registration_departure", "RegistrationReference", "registration_reference", "registration_basis",
+           "SteppingStone", "stepping_stone",
            "transfer_to_each", "shipped_reference", "SHIPPED_REFERENCE_NAME"]
 
 log = logging.getLogger(__name__)
 
 #: Bumped when the transferred landmarks change for the same inputs (build caches key on it).
-CORRESPOND_VERSION = 3
+CORRESPOND_VERSION = 4  # 4: references above 1.5 REGISTER_REFERENCE_VERTICES registered as a copy
 
 #: Every n-th HKS time and WKS energy used by the maps (see ``transfer_landmarks``).
 SPECTRAL_EVERY = (3, 10)
@@ -128,12 +131,104 @@ def _shipped_reference() -> TexturedMesh:
 #: eigenfunctions of the reference that the registration's displacement is made of
 REGISTRATION_BASIS = 100
 
+#: A reference of more than 1.5 times this many vertices is registered as a vertex-clustered
+#: copy of about this many (:func:`registration_reference`): the closest-point terms sample 3000
+#: of its points and the displacement is smooth, while its eigenpairs and every iteration's
+#: normals cost in proportion to its size. (A copy of more than two thirds of the vertices would
+#: save little for its coarser triangles.) A 52k-vertex reference onto six 53k-58k-vertex scans
+#: (two threads, loading included): 5.86 -> 3.36 s per scan. Landmark error of four samples of ten
+#: hard ICT scans from references of 21k / 28k / 38k / 28k vertices, each copied to 20k:
+#: 3.942 / 3.036 / 3.224 / 3.602 -> 3.960 / 2.991 / 3.270 / 3.676 mm; issue 12's benchmark (its
+#: 21k-vertex reference copied) 3.65 -> 3.76 mm after the build, hence the 1.5.
+REGISTER_REFERENCE_VERTICES = 20000
+
+
+@dataclass(frozen=True, eq=False)
+class RegistrationReference:
+    """The mesh :func:`register_landmarks` deforms in place of a reference.
+
+    Attributes
+    ----------
+    mesh : TexturedMesh
+        The reference itself, or (above 1.5 ``REGISTER_REFERENCE_VERTICES``) its vertex-clustered
+        copy (:func:`mmbuild.correspond.register.decimate`), with the reference's landmarks.
+    colors : (n_w, 3) float64 or None
+        Its vertex colours (sampled from the reference's texture once).
+    labels : (n_r,) int64 or None
+        The copy's vertex each reference vertex was merged into (the nearest one for a vertex of
+        a dropped piece); ``None`` when ``mesh`` is the reference.
+    """
+
+    mesh: TexturedMesh
+    colors: np.ndarray | None
+    labels: np.ndarray | None
+
+
+_WORK: dict = {}
+_WORK_LOCK = threading.Lock()
+
+
+def registration_reference(reference: TexturedMesh, *,
+                           copy_vertices: int = REGISTER_REFERENCE_VERTICES) -> RegistrationReference:
+    """The mesh that stands for ``reference`` in :func:`register_landmarks` (the last few are
+    kept: a build registers one reference onto every scan, from several threads).
+
+    Parameters
+    ----------
+    reference : TexturedMesh
+        With ``landmarks`` (L, 3).
+    copy_vertices : int
+        Above 1.5 times this many vertices, a vertex-clustered copy of about this many is used.
+
+    Returns
+    -------
+    RegistrationReference
+    """
+    from mmbuild.correspond.register import decimate
+
+    if reference.landmarks is None:
+        raise InputError(reference.source, "the reference needs landmarks to transfer")
+    v = np.ascontiguousarray(reference.vertices, dtype=np.float64)
+    digest = hashlib.blake2b(v.tobytes() + np.ascontiguousarray(reference.faces, dtype=np.int64).tobytes()
+                             + np.ascontiguousarray(reference.landmarks, dtype=np.float64).tobytes(),
+                             digest_size=16).hexdigest()
+    key = (digest, reference.name, int(copy_vertices))
+    with _WORK_LOCK:
+        hit = _WORK.get(key)
+    if hit is not None:
+        return hit
+    if reference.n_vertices <= 1.5 * copy_vertices:
+        work = RegistrationReference(mesh=reference, colors=_colors(reference), labels=None)
+    else:
+        dec = decimate(reference, copy_vertices)
+        copy = dec.mesh.replace(landmarks=np.asarray(reference.landmarks, dtype=np.float64))
+        labels = dec.labels.copy()
+        lost = labels < 0
+        if lost.any():
+            labels[lost] = cKDTree(copy.vertices).query(v[lost])[1]
+        log.debug("%s: registered as a %d-vertex copy of its %d vertices", reference.name, copy.n_vertices,
+                  reference.n_vertices)
+        work = RegistrationReference(mesh=copy, colors=_colors(copy), labels=labels.astype(np.int64))
+    with _WORK_LOCK:
+        if len(_WORK) >= 4:
+            _WORK.pop(next(iter(_WORK)))
+        _WORK[key] = work
+    return work
+
+
+def registration_basis(reference: TexturedMesh, *, cache_dir=None) -> Eigenbasis:
+    """The eigenbasis :func:`register_landmarks` deforms ``reference`` in (that of
+    :func:`registration_reference`'s mesh, ``REGISTRATION_BASIS`` pairs; cached on disk in
+    ``cache_dir`` when given)."""
+    w = registration_reference(reference).mesh
+    return cached_eigenbasis(w.vertices, w.faces, k=REGISTRATION_BASIS, cache_dir=cache_dir)
+
 
 @lru_cache(maxsize=1)
 def _shipped_basis() -> Eigenbasis:
     from mmbuild.geometry.laplacian import eigenbasis
 
-    ref = _shipped_reference()
+    ref = registration_reference(_shipped_reference()).mesh
     return eigenbasis(ref.vertices, ref.faces, k=REGISTRATION_BASIS)
 
 
@@ -437,7 +532,8 @@ def transfer_landmarks(reference: TexturedMesh, scans: list, *, k: int = 30, k_b
 def register_landmarks(reference: TexturedMesh, scan: TexturedMesh, *, k_basis: int = REGISTRATION_BASIS,
                        schedule=REGISTER_ONLY_SCHEDULE, color_weight: float = REGISTER_COLOR_WEIGHT,
                        cache_dir=None, basis: Eigenbasis | None = None,
-                       shape_weight: float | None = None) -> LandmarkTransfer:
+                       shape_weight: float | None = None,
+                       reference_vertices: int = REGISTER_REFERENCE_VERTICES) -> LandmarkTransfer:
     """Carry the reference's landmarks to a scan by registration alone (no functional map).
 
     The reference is placed on the scan by a landmark-free search over orientations
@@ -446,7 +542,9 @@ def register_landmarks(reference: TexturedMesh, scan: TexturedMesh, *, k_basis: 
     reference's own Laplace–Beltrami eigenfunctions
     (:func:`mmbuild.correspond.register.register_to_scan`, with a similarity in its rigid
     stages and closest points in position and appearance). Only the reference's
-    eigenbasis is needed, so a scan costs the same whatever its density. Where the rigid
+    eigenbasis is needed, so a scan costs the same whatever its density; a reference of more
+    than 1.5 ``reference_vertices`` is registered as its vertex-clustered copy
+    (:func:`registration_reference`), so neither does the reference's. Where the rigid
     search leaves less than ``SUSPECT_OVERLAP`` of a landmarked scan on the scan, the shipped
     face is registered too, the reference is also started from its landmarks, and of the two
     registrations the one that agrees with them is kept.
@@ -471,17 +569,22 @@ def register_landmarks(reference: TexturedMesh, scan: TexturedMesh, *, k_basis: 
     cache_dir : path-like, optional
         Eigenbasis cache.
     basis : Eigenbasis, optional
-        The reference's, precomputed (with at least ``max(schedule)`` pairs, else capped).
+        The reference's (:func:`registration_basis`: that of the mesh that stands for it),
+        precomputed (with at least ``max(schedule)`` pairs, else capped).
     shape_weight : float, optional
         Millimetres per 1/50 mm^-1 of smoothed mean curvature as a further closest-point
         feature (``shape_weight`` of :func:`mmbuild.correspond.register.register_to_scan`; 0:
         none). Default: ``REGISTER_SHAPE_WEIGHT`` from a reference that is a scan (of the
         same database, so from the same source), none from the shipped synthetic face.
+    reference_vertices : int
+        A reference of more than 1.5 times this many vertices is registered as a
+        vertex-clustered copy of about this many (:func:`registration_reference`; its landmarks
+        are carried as points, the point map back through the clustering).
 
     Returns
     -------
     LandmarkTransfer
-        ``C_rs`` is ``None``; ``p2p_rs`` holds the scan vertex nearest each deformed
+        ``C_rs`` is ``None``; ``p2p_rs`` (n_r,) holds the scan vertex nearest each deformed
         reference vertex.
     """
     from mmbuild.correspond.register import register_to_scan, rigid_placement
@@ -490,11 +593,16 @@ def register_landmarks(reference: TexturedMesh, scan: TexturedMesh, *, k_basis: 
         shape_weight = 0.0 if reference.name == SHIPPED_REFERENCE_NAME else REGISTER_SHAPE_WEIGHT
     if reference.landmarks is None:
         raise InputError(reference.source, "the reference needs landmarks to transfer")
+    work = registration_reference(reference, copy_vertices=reference_vertices)
+    W = work.mesh
     if basis is None:
-        basis = cached_eigenbasis(reference.vertices, reference.faces, k=k_basis, cache_dir=cache_dir)
+        basis = cached_eigenbasis(W.vertices, W.faces, k=k_basis, cache_dir=cache_dir)
+    elif basis.evecs.shape[0] != W.n_vertices:
+        raise InputError("basis", f"has {basis.evecs.shape[0]} rows, but the reference is registered as a mesh of "
+                                  f"{W.n_vertices} vertices (use registration_basis(reference))")
     from mmbuild.geometry.procrustes import procrustes
 
-    placed = rigid_placement(reference.vertices, reference.faces, scan.vertices, scan.faces)
+    placed = rigid_placement(W.vertices, W.faces, scan.vertices, scan.faces)
     log.debug("%s: reference placed, score %.2f mm, overlap %.2f", scan.name, placed.score, placed.overlap)
     starts, guess = [placed.transform], None
     if placed.overlap < SUSPECT_OVERLAP and reference.name != SHIPPED_REFERENCE_NAME:
@@ -503,12 +611,13 @@ def register_landmarks(reference: TexturedMesh, scan: TexturedMesh, *, k_basis: 
         guess = register_landmarks(shipped_reference(), scan, basis=_shipped_basis(),
                                    color_weight=color_weight).landmarks
         starts.append(procrustes(reference.landmarks, guess, scale=True))
-    _, lm_face, lm_bary = closest_points(reference.vertices, reference.faces, reference.landmarks)
+    _, lm_face, lm_bary = closest_points(W.vertices, W.faces, W.landmarks)
     K = basis.evecs.shape[1]
-    regs = [register_to_scan(reference.vertices, reference.faces, basis.evecs, lm_face, lm_bary, scan.vertices,
-                             scan.faces, st.apply(reference.vertices),
+    scan_colors = _colors(scan)
+    regs = [register_to_scan(W.vertices, W.faces, basis.evecs, lm_face, lm_bary, scan.vertices,
+                             scan.faces, st.apply(W.vertices),
                              schedule=[q for q in schedule if q <= K] or [K], scale=True,
-                             smooth=REGISTER_SMOOTH, ref_colors=_colors(reference), scan_colors=_colors(scan),
+                             smooth=REGISTER_SMOOTH, ref_colors=work.colors, scan_colors=scan_colors,
                              color_weight=color_weight, shape_weight=shape_weight)
             for st in starts]
     # of the two, the one whose landmarks agree with the shipped face's
@@ -518,8 +627,15 @@ def register_landmarks(reference: TexturedMesh, scan: TexturedMesh, *, k_basis: 
         log.info("%s: doubtful placement (overlap %.2f); %s start kept", scan.name, placed.overlap,
                  "the shipped face's" if reg is regs[-1] else "its own")
     log.debug("%s: registered, rms %.2f mm, %.0f %% kept", scan.name, reg.rms, 100 * reg.kept)
+    Y = reg.vertices
+    if work.labels is not None:
+        # each reference vertex: its cluster's deformed place plus its offset from the cluster,
+        # turned and scaled with the registration's similarity
+        lab = work.labels
+        off = np.asarray(reference.vertices, dtype=np.float64) - W.vertices[lab]
+        Y = Y[lab] + reg.scale * off @ np.asarray(reg.rotation).T
     tree = cKDTree(scan.vertices)
-    p2p = tree.query(reg.vertices)[1].astype(np.int64)
+    p2p = tree.query(Y)[1].astype(np.int64)
     ids = tree.query(reg.landmarks)[1].astype(np.int64)
     return LandmarkTransfer(landmarks=reg.landmarks, vertex_ids=ids, C_rs=None, p2p_rs=p2p)
 
@@ -589,11 +705,18 @@ def stepping_stone(stone: TexturedMesh, second: TexturedMesh, *, cache_dir=None)
     """
     if stone.landmarks is None:
         raise InputError(stone.source, "the stone needs the landmarks the shipped face gave it")
+    from concurrent.futures import ThreadPoolExecutor
+
+    from threadpoolctl import threadpool_limits
+
     shipped = shipped_reference()
     second = second.replace(landmarks=None)
-    basis = cached_eigenbasis(shipped.vertices, shipped.faces, k=REGISTRATION_BASIS, cache_dir=cache_dir)
-    tr_ship = register_landmarks(shipped, second, basis=basis)
-    tr_stone = register_landmarks(stone, second, cache_dir=cache_dir)
+    ship_basis = registration_basis(shipped, cache_dir=cache_dir)
+    # the stone's eigenpairs and registration beside the shipped face's registration, a core each
+    with threadpool_limits(1), ThreadPoolExecutor(1, thread_name_prefix="mmbuild-stone") as pool:
+        from_stone = pool.submit(register_landmarks, stone, second, cache_dir=cache_dir)
+        tr_ship = register_landmarks(shipped, second, basis=ship_basis)
+        tr_stone = from_stone.result()
     d_ship = registration_departure(shipped, second, tr_ship)
     d_stone = registration_departure(stone, second, tr_stone)
     used = bool(d_stone < d_ship)
@@ -658,7 +781,7 @@ def transfer_to_each(reference: TexturedMesh, items: list, load, *, k: int = 30,
         return done
 
     if mode == "register":
-        basis = cached_eigenbasis(reference.vertices, reference.faces, k=REGISTRATION_BASIS, cache_dir=cache_dir)
+        basis = registration_basis(reference, cache_dir=cache_dir)
         # (thread-safe, and NumPy and k-d tree queries release Python's lock: a scan per core)
         return per_scan(partial(_register_one, reference, basis, load), "correspond: registration", threaded=True)
     ref_spec = spectrum(reference, cache_dir=cache_dir)

@@ -297,6 +297,44 @@ def test_registration_transfer_accuracy_and_no_flip(faces):
         register_landmarks(ref.replace(landmarks=None), faces[1].mesh)
 
 
+def test_dense_reference_is_registered_as_a_copy(faces):
+    """Above 1.5 ``reference_vertices``, `register_landmarks` deforms a vertex-clustered copy of the
+    reference (made once, its landmarks kept) and carries the point map back through the
+    clustering: the landmarks and the point map stay about as good as from the full reference
+    (point map: anatomical distance on the mean face between each reference vertex and its match)."""
+    from mmbuild.correspond.transfer import register_landmarks, registration_basis, registration_reference
+    from mmbuild.datasets.synth.surface import evaluate
+
+    ref = faces[0].mesh
+    work = registration_reference(ref, copy_vertices=2500)
+    assert registration_reference(ref, copy_vertices=2500) is work  # kept for the next scan
+    assert 0.8 * 2500 <= work.mesh.n_vertices <= 1.2 * 2500
+    np.testing.assert_array_equal(work.mesh.landmarks, ref.landmarks)
+    assert work.labels.shape == (ref.n_vertices,) and work.labels.min() >= 0
+    assert work.labels.max() < work.mesh.n_vertices and work.colors.shape == (work.mesh.n_vertices, 3)
+    # each reference vertex was merged into a copy vertex within a cluster's size of it
+    assert np.linalg.norm(ref.vertices - work.mesh.vertices[work.labels], axis=1).max() < 6.0
+    for n in (ref.n_vertices, ref.n_vertices // 1.5 + 1):  # not worth a copy
+        small = registration_reference(ref, copy_vertices=int(n))
+        assert small.mesh is ref and small.labels is None
+
+    def p2p_error(tr, f):
+        here = evaluate(faces[0].st)
+        there = evaluate(f.st[tr.p2p_rs])
+        return float(np.linalg.norm(here - there, axis=1).mean())
+
+    scans = [f.mesh.replace(landmarks=None) for f in faces[1:3]]
+    full = [register_landmarks(ref, m) for m in scans]
+    copy = [register_landmarks(ref, m, reference_vertices=2500) for m in scans]
+    check_transfer(copy, faces[:3], bound=REGISTER_BOUND)
+    for a, b, f in zip(full, copy, faces[1:3]):
+        ea, eb = p2p_error(a, f), p2p_error(b, f)
+        print(f"point map error: full reference {ea:.2f} mm, copy {eb:.2f} mm")
+        assert eb < 1.5 * ea + 0.5
+    with pytest.raises(ValueError, match="basis.*registration_basis"):
+        register_landmarks(ref, scans[0], reference_vertices=2500, basis=registration_basis(faces[1].mesh))
+
+
 def test_registration_from_the_shipped_reference(faces):
     """The shipped synthetic face registered onto posed synthetic scans of other people."""
     from mmbuild.correspond.transfer import register_landmarks, shipped_reference
