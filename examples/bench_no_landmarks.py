@@ -28,7 +28,8 @@ landmarked) with the default registration, with functional maps (``correspond.mo
 ``--method fmaps`` for the maps). ``--stage speed`` times issue 12's speed target: the whole
 correspondence stage of a build (loading the OBJ files included) on scans of 48k-60k vertices,
 with both cores and with one. Seconds are also given in units of a fixed workload timed in the
-same process (``machine_baseline``), since a shared machine's speed varies by 1.5x from hour to hour.
+same process (``mmbuild.bench.baseline_seconds``, sorting 2^20 doubles: the unit of ``mmbuild
+bench``), since a shared machine's speed varies by 1.5x from hour to hour.
 
     python examples/bench_no_landmarks.py                    # 20 people, 1024²
     python examples/bench_no_landmarks.py --quick            # 6 people, 512²
@@ -48,19 +49,9 @@ from pathlib import Path
 
 import numpy as np
 
+from mmbuild.bench import baseline_seconds
 from mmbuild.build import BuildConfig, build  # noqa: E402
 from mmbuild.datasets import ict
-
-
-def machine_baseline(repeats: int = 7) -> float:
-    """Seconds of a fixed workload (sorting 2M random doubles), the median of ``repeats``."""
-    x = np.random.default_rng(0).random(2_000_000)
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        np.sort(x)
-        times.append(time.perf_counter() - t0)
-    return float(np.median(times))
 
 
 def random_rigid(rng: np.random.Generator, *, max_deg: float = 20.0, max_shift: float = 50.0):
@@ -132,11 +123,11 @@ def run_build(scans, truths, root: Path, cfg: BuildConfig, keep: set):
     """Build with the landmarks of the scans in ``keep`` only; returns the numbers of one row."""
     sc = [m.replace(landmarks=m.landmarks if i in keep else None) for i, m in enumerate(scans)]
     attrs = [t.attributes() for t in truths]
-    b0 = machine_baseline()
+    b0 = baseline_seconds()
     t0 = time.perf_counter()
     res = build(sc, root, cfg, attributes=attrs)
     wall = time.perf_counter() - t0
-    base = (b0 + machine_baseline()) / 2
+    base = (b0 + baseline_seconds()) / 2
     e = ict.correspondence_error(res)
     free = {m.name: m.landmarks for i, m in enumerate(scans) if i not in keep} or \
         {m.name: m.landmarks for m in scans}
@@ -193,15 +184,15 @@ def speed(data, args):
     with tempfile.TemporaryDirectory() as tmp:
         paths = [save_mesh_obj(Path(tmp) / f"{m.name}.obj", m) for m in scans]
         for threads in (2, 1):
-            b0 = machine_baseline()
+            b0 = baseline_seconds()
             t0 = time.perf_counter()
             correspond.transfer_to_each(ref, paths, load_mesh, mode="register", engine=LocalEngine(threads=threads))
             secs = (time.perf_counter() - t0) / n
-            base = (b0 + machine_baseline()) / 2
+            base = (b0 + baseline_seconds()) / 2
             rows.append((threads, secs, base))
     print(f"\ncorrespondence stage per scan, {n} scans of {', '.join(str(m.n_vertices) for m in scans)} vertices "
           f"(loading included), reference of {ref.n_vertices} vertices")
-    print("| threads | s per scan | in baselines (sorting 2M doubles: ms) |")
+    print("| threads | s per scan | in baselines (sorting 2^20 doubles: ms) |")
     print("|---|---|---|")
     for threads, secs, base in rows:
         print(f"| {threads} | {secs:.2f} | {secs / base:.0f} ({1000 * base:.0f} ms) |")
@@ -263,7 +254,7 @@ def main():
     what = "8 expressions of one ICT person" if args.person else f"{n} ICT-FaceKit people"
     print(f"\n{what}, 8k-60k vertices, ≤20° any axis + ≤50 mm, 0.1-0.3 mm noise, per-person tone, {size}²")
     print("| landmarks | spread mean / p95 (mm) | landmark error after build mean / p95 (mm) | "
-          "correspondence s per scan (in baselines of sorting 2M doubles) |")
+          "correspondence s per scan (in baselines of sorting 2^20 doubles) |")
     print("|---|---|---|---|")
     base = results.get("all landmarked")
     for label, r in results.items():
