@@ -150,7 +150,7 @@ def _correspond_rows(rows, base, n_vertices, repeats):
 
     free = [m.replace(landmarks=None) for m in meshes[1:]]
     for threads in (1, 2):
-        register._SHAPE_FEATURES.clear()  # each run computes the scans' curvature afresh
+        register.SHAPE_FEATURES.clear()  # each run computes the scans' curvature afresh
         t = time.perf_counter()
         transfer_to_each(meshes[0], free, lambda m: m, mode="register", cache_dir=tmp.name,
                          engine=LocalEngine(threads=threads))

@@ -11,9 +11,9 @@ PKG = Path(mmbuild.__file__).resolve().parent
 #: a folder (or top-level module) may import only from its own rank or lower ranks; the data
 #: sets are two: the synthetic faces (which the library ships as its reference face) low, the
 #: ICT-FaceKit samples and correspondence metrics (evaluation helpers using the model) high
-RANK = {"errors": 0, "mesh": 0, "landmarks": 0, "progress": 0, "engine": 0, "io": 1, "geometry": 2, "datasets.synth": 2,
-        "datasets.folders": 2, "uv": 3, "correspond": 4, "align": 5, "model": 6, "datasets": 7, "build": 7,
-        "report": 7, "web": 0, "bench": 8, "cli": 9, "__main__": 9}
+RANK = {"errors": 0, "mesh": 0, "landmarks": 0, "progress": 0, "engine": 0, "memo": 0, "io": 1, "geometry": 2,
+        "datasets.synth": 2, "datasets.folders": 2, "uv": 3, "correspond": 4, "align": 5, "model": 6, "datasets": 7,
+        "build": 7, "report": 7, "web": 0, "bench": 8, "cli": 9, "__main__": 9}
 
 
 def _modules():

@@ -280,14 +280,15 @@ def _stepping_stone(ctx: StageContext, shipped: TexturedMesh, ckey: dict, need: 
 
     cfg, paths = ctx.cfg, ctx.paths
     a, b = need[0], need[1]
-    got = _transfer_cached(ctx, shipped, ckey, [a], fault)
-    if a.name not in got:
-        return None, got
     try:
-        mesh_a = _load_checked(a, cfg, landmarks=False).replace(landmarks=got[a.name])
+        mesh_a = _load_checked(a, cfg, landmarks=False)  # once: for its transfer and as the stone
     except SCAN_FAULTS as exc:
         fault((a,), exc)
         return None, {}
+    got = _transfer_cached(ctx, shipped, ckey, [a], fault, loaded=mesh_a)
+    if a.name not in got:
+        return None, got
+    mesh_a = mesh_a.replace(landmarks=got[a.name])
     f = paths.cache / "correspond" / "stepping-stone.json"
     key = hash_json({**ckey, "a": source_key(a.source), "b": source_key(b.source)})
     info = json.loads(f.read_text()) if f.exists() else {}
@@ -312,9 +313,11 @@ def _stepping_stone(ctx: StageContext, shipped: TexturedMesh, ckey: dict, need: 
     return ((a, mesh_a) if info["stone"] else None), got
 
 
-def _transfer_cached(ctx: StageContext, ref_mesh: TexturedMesh, ckey: dict, need: list, fault) -> dict:
+def _transfer_cached(ctx: StageContext, ref_mesh: TexturedMesh, ckey: dict, need: list, fault, *,
+                     loaded: TexturedMesh | None = None) -> dict:
     """Landmarks from ``ref_mesh`` for the scans ``need`` (read from the cache where its key
-    matches, else transferred and cached); a scan that fails is passed to ``fault``.
+    matches, else transferred and cached); a scan that fails is passed to ``fault``. ``loaded``:
+    the mesh of the one scan in ``need``, already loaded by the caller.
 
     Returns
     -------
@@ -337,7 +340,13 @@ def _transfer_cached(ctx: StageContext, ref_mesh: TexturedMesh, ckey: dict, need
     if c.mode == "groupwise":
         # the whole collection at once (a cached scan is recomputed with the others)
         todo = [(s, _transfer_key(ckey, s)) for s in need]
-    done = transfer_to_each(ref_mesh, todo, lambda item: _load_checked(item[0], cfg, landmarks=False), k=c.k,
+    if loaded is not None and len(need) != 1:
+        raise ValueError("loaded: only for a single scan")
+
+    def load(item):
+        return loaded if loaded is not None else _load_checked(item[0], cfg, landmarks=False)
+
+    done = transfer_to_each(ref_mesh, todo, load, k=c.k,
                             mode="pairwise" if c.mode == "gmds" else c.mode, orthonormal=c.orthonormal,
                             refine=_refine(c), extrinsic=c.extrinsic, gmds=c.mode == "gmds",
                             cache_dir=paths.eigenbasis, engine=ctx.engine, on_fault=fault)

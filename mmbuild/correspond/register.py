@@ -19,7 +19,6 @@ face is rigidly in place, the shape itself pins the nose, lips, eyes and chin.
 from __future__ import annotations
 
 import logging
-import threading
 from dataclasses import dataclass
 
 import numpy as np
@@ -27,6 +26,7 @@ from scipy.spatial import cKDTree
 
 from mmbuild.errors import InputError
 from mmbuild.geometry.procrustes import Similarity, procrustes
+from mmbuild.memo import ContentCache, content_key
 from mmbuild.mesh import TexturedMesh, closest_points, vertex_normals
 
 __all__ = ["Decimation", "decimate", "RigidPlacement", "rigid_placement", "Registration", "register_to_scan"]
@@ -105,9 +105,21 @@ def decimate(mesh: TexturedMesh, n_target: int) -> Decimation:
     return Decimation(mesh=copy, labels=new[lab])
 
 
-#: Starts of :func:`rigid_placement`'s coarse pass that go on after its first two
-#: iterations (of 140): the rest are dropped (see :func:`_coarse_icp`).
+#: Starts of :func:`rigid_placement`'s coarse pass (of 140) that go on after its first
+#: ``PLACEMENT_PRUNE_AFTER`` iterations: the rest are dropped (see :func:`_coarse_icp`).
 PLACEMENT_SURVIVORS = 20
+
+#: Iterations of :func:`rigid_placement`'s coarse pass that all its starts take (after one, a
+#: reference cropped above the mouth lost its true start on a larger head, 134 mm off).
+PLACEMENT_PRUNE_AFTER = 2
+
+#: Distinct poses of :func:`rigid_placement` that take all fifteen point-to-plane steps (the
+#: closest after five; the others stop there). With two (was all six), the landmark error of
+#: 40 ICT-FaceKit registrations (four samples of ten hard scans) went 3.942 / 3.036 / 3.270 /
+#: 3.602 -> 3.948 / 3.040 / 3.272 / 3.589 mm (6 of the 40 placements moved by more than
+#: 0.5 mm, the registration's own rigid steps took them to the same fit), and the search took
+#: 0.70-0.86 of its time (three alternating runs in one process).
+PLACEMENT_FINALISTS = 2
 
 
 @dataclass(frozen=True, eq=False)
@@ -249,10 +261,12 @@ def rigid_placement(ref_vertices: np.ndarray, ref_faces: np.ndarray, scan_vertic
     each (the centroids matched, or the reference moved half the scan's standard deviation
     along either of its two main axes). The ``keep`` best distinct poses after a coarse
     point-to-point pass on a quarter of the samples (all starts at once, the best
-    ``PLACEMENT_SURVIVORS`` going on after two iterations: :func:`_coarse_icp`) are refined
-    (point-to-point, then point-to-plane with the scale), and the one whose reference surface
-    lies closest to the scan wins. (The pruning and the deduplication left the landmark error
-    of 40 ICT registrations within 0.01 mm and cut the search's cost about in half.) The scan
+    ``PLACEMENT_SURVIVORS`` going on after ``PLACEMENT_PRUNE_AFTER`` (two) iterations:
+    :func:`_coarse_icp`) are refined (point-to-point, then point-to-plane with the scale; the
+    ``PLACEMENT_FINALISTS`` closest after five of those steps take ten more), and the one whose
+    reference surface lies closest to the scan wins. (The pruning and the deduplication left the
+    landmark error of 40 ICT registrations within 0.01 mm and cut the search's cost about in
+    half.) The scan
     may be in any orientation and carry more (head, neck, shoulders) or less (a cropped
     forehead) than the reference; both are in millimetres, so the scale is searched only
     within ``scale_range``.
@@ -362,7 +376,7 @@ def rigid_placement(ref_vertices: np.ndarray, ref_faces: np.ndarray, scan_vertic
     R0 = np.array([R for R in starts for _ in shifts])
     t0 = np.array([cV + dt - R @ cX for R in starts for dt in shifts])
     Rc, tc, sc_c, _ = _coarse_icp(X[coarse], nX[coarse], V, nV, scan_coarse, R0, t0, cap=cap, iterations=8,
-                                  survivors=PLACEMENT_SURVIVORS)
+                                  survivors=PLACEMENT_SURVIVORS, prune_after=PLACEMENT_PRUNE_AFTER)
     # the ``keep`` best distinct poses (starts that converged to one pose are refined once)
     found = []
     for h in np.argsort(sc_c, kind="stable"):
@@ -372,10 +386,15 @@ def rigid_placement(ref_vertices: np.ndarray, ref_faces: np.ndarray, scan_vertic
             found.append((Rc[h], c_h))
             if len(found) == keep:
                 break
-    best = None
+    # each pose: point-to-point steps, then point-to-plane ones; only the ``PLACEMENT_FINALISTS``
+    # closest after five of those take the other ten
+    fits = []
     for R, c in found:
-        s, t = 1.0, c - R @ cX
-        fit = plane_icp(*icp(R, s, t, fine, scan_fine, 5, False), fine, scan_fine, 15)
+        fit = plane_icp(*icp(R, 1.0, c - R @ cX, fine, scan_fine, 5, False), fine, scan_fine, 5)
+        fits.append((score(*fit, fine, scan_fine)[0], len(fits), fit))
+    best = None
+    for _, _, fit in sorted(fits, key=lambda x: x[:2])[:PLACEMENT_FINALISTS]:
+        fit = plane_icp(*fit, fine, scan_fine, 10)
         sc, ov = score(*fit, fine, scan_fine)
         if best is None or sc < best[0]:
             best = (sc, ov, fit)
@@ -436,8 +455,9 @@ def _appearance(colors) -> np.ndarray:
     return (feat - feat.mean(axis=0)) / np.where(sd > 1e-9, sd, 1.0)
 
 
-_SHAPE_FEATURES: dict = {}
-_SHAPE_LOCK = threading.Lock()
+#: The last few meshes' curvature features (:func:`register_to_scan`'s ``shape_weight``; a
+#: reference is registered onto every scan of a build): ``SHAPE_FEATURES.clear()`` forgets them.
+SHAPE_FEATURES = ContentCache(4)
 
 
 #: Mean curvature (1/mm) that :func:`register_to_scan`'s ``shape_weight`` is given per: that of a
@@ -449,26 +469,18 @@ SHAPE_UNIT = 1.0 / 50.0
 def _shape_feature(vertices: np.ndarray, faces: np.ndarray, sigma: float) -> np.ndarray:
     """(n, 1) smoothed mean curvature in units of ``SHAPE_UNIT``, clipped at 5 (a 10 mm
     sphere): physical units, so that the reference and the scan compare whatever their crops.
-    The last few meshes' are kept (a reference is registered onto every scan of a build)."""
-    import hashlib
-
+    Kept in ``SHAPE_FEATURES``."""
     from mmbuild.geometry.curvature import smoothed_mean_curvature
 
     v = np.ascontiguousarray(vertices, dtype=np.float64)
     f = np.ascontiguousarray(faces, dtype=np.int64)
-    key = (hashlib.blake2b(v.tobytes() + f.tobytes(), digest_size=16).hexdigest(), float(sigma))
-    with _SHAPE_LOCK:
-        hit = _SHAPE_FEATURES.get(key)
-    if hit is not None:
-        return hit
-    h = smoothed_mean_curvature(v, f, sigma=sigma)
-    out = np.clip(h / SHAPE_UNIT, -5.0, 5.0)[:, None]
-    out.setflags(write=False)
-    with _SHAPE_LOCK:
-        if len(_SHAPE_FEATURES) >= 4:
-            _SHAPE_FEATURES.pop(next(iter(_SHAPE_FEATURES)))
-        _SHAPE_FEATURES[key] = out
-    return out
+
+    def compute():
+        out = np.clip(smoothed_mean_curvature(v, f, sigma=sigma) / SHAPE_UNIT, -5.0, 5.0)[:, None]
+        out.setflags(write=False)
+        return out
+
+    return SHAPE_FEATURES.get((content_key(v, f), float(sigma)), compute)
 
 
 def register_to_scan(ref_vertices: np.ndarray, ref_faces: np.ndarray, ref_evecs: np.ndarray,

@@ -19,9 +19,7 @@ matched to vertex ``i`` of the reference.
 from __future__ import annotations
 
 import dataclasses
-import hashlib
 import logging
-import threading
 from dataclasses import dataclass
 from functools import lru_cache
 
@@ -35,6 +33,7 @@ from mmbuild.correspond.fmaps.pointmaps import p2p_from_fmap
 from mmbuild.correspond.fmaps.refine import zoomout
 from mmbuild.errors import InputError
 from mmbuild.geometry.laplacian import Eigenbasis, cached_eigenbasis
+from mmbuild.memo import ContentCache, content_key
 from mmbuild.mesh import TexturedMesh, closest_points
 
 __all__ = ["Spectrum", "spectrum", "lifted_evecs", "LandmarkTransfer", "transfer_landmarks", "register_landmarks",
@@ -164,8 +163,7 @@ class RegistrationReference:
     labels: np.ndarray | None
 
 
-_WORK: dict = {}
-_WORK_LOCK = threading.Lock()
+_WORK = ContentCache(4)
 
 
 def registration_reference(reference: TexturedMesh, *,
@@ -189,17 +187,10 @@ def registration_reference(reference: TexturedMesh, *,
     if reference.landmarks is None:
         raise InputError(reference.source, "the reference needs landmarks to transfer")
     v = np.ascontiguousarray(reference.vertices, dtype=np.float64)
-    digest = hashlib.blake2b(v.tobytes() + np.ascontiguousarray(reference.faces, dtype=np.int64).tobytes()
-                             + np.ascontiguousarray(reference.landmarks, dtype=np.float64).tobytes(),
-                             digest_size=16).hexdigest()
-    key = (digest, reference.name, int(copy_vertices))
-    with _WORK_LOCK:
-        hit = _WORK.get(key)
-    if hit is not None:
-        return hit
-    if reference.n_vertices <= 1.5 * copy_vertices:
-        work = RegistrationReference(mesh=reference, colors=_colors(reference), labels=None)
-    else:
+
+    def compute():
+        if reference.n_vertices <= 1.5 * copy_vertices:
+            return RegistrationReference(mesh=reference, colors=_colors(reference), labels=None)
         dec = decimate(reference, copy_vertices)
         copy = dec.mesh.replace(landmarks=np.asarray(reference.landmarks, dtype=np.float64))
         labels = dec.labels.copy()
@@ -208,12 +199,11 @@ def registration_reference(reference: TexturedMesh, *,
             labels[lost] = cKDTree(copy.vertices).query(v[lost])[1]
         log.debug("%s: registered as a %d-vertex copy of its %d vertices", reference.name, copy.n_vertices,
                   reference.n_vertices)
-        work = RegistrationReference(mesh=copy, colors=_colors(copy), labels=labels.astype(np.int64))
-    with _WORK_LOCK:
-        if len(_WORK) >= 4:
-            _WORK.pop(next(iter(_WORK)))
-        _WORK[key] = work
-    return work
+        return RegistrationReference(mesh=copy, colors=_colors(copy), labels=labels.astype(np.int64))
+
+    key = (content_key(v, np.asarray(reference.faces, dtype=np.int64),
+                       np.asarray(reference.landmarks, dtype=np.float64)), reference.name, int(copy_vertices))
+    return _WORK.get(key, compute)
 
 
 def registration_basis(reference: TexturedMesh, *, cache_dir=None) -> Eigenbasis:

@@ -7,7 +7,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from mmbuild.errors import InputError
-from mmbuild.geometry.laplacian import as_vertices_faces, cotangent_laplacian, heat_smooth, mixed_voronoi_areas
+from mmbuild.geometry.laplacian import _heat_step, as_vertices_faces, cotangent_laplacian, mixed_voronoi_areas
 from mmbuild.geometry.topology import boundary_vertices, vertex_adjacency
 from mmbuild.mesh import vertex_normals
 
@@ -70,8 +70,13 @@ def curvatures(vertices: np.ndarray, faces: np.ndarray, *, boundary: str = "extr
     v, f = as_vertices_faces(vertices, faces)
     if boundary not in ("extrapolate", "raw"):
         raise InputError("boundary", f'must be "extrapolate" or "raw", got {boundary!r}')
-    n = v.shape[0]
     L, _ = cotangent_laplacian(v, f, mass="lumped", cot_max=cot_max)
+    return _curvatures(v, f, L, boundary, cot_max)
+
+
+def _curvatures(v: np.ndarray, f: np.ndarray, L, boundary: str, cot_max: float) -> Curvatures:
+    # :func:`curvatures`, given the mesh's cotangent stiffness ``L``
+    n = v.shape[0]
     area = mixed_voronoi_areas(v, f, cot_max=cot_max)
     hn = (L @ v) / area[:, None]
     normals = vertex_normals(v, f)
@@ -141,9 +146,15 @@ def smoothed_mean_curvature(vertices: np.ndarray, faces: np.ndarray, *, sigma: f
     if not 0.0 <= winsorise < 0.5:
         raise InputError("winsorise", f"must be in [0, 0.5), got {winsorise}")
     v, f = as_vertices_faces(vertices, faces)
-    H = curvatures(v, f).mean
+    if not sigma > 0:
+        raise InputError("sigma", f"must be positive, got {sigma}")
+    # one cotangent matrix for the curvature and its smoothing (heat_smooth's)
+    L, M = cotangent_laplacian(v, f, mass="lumped")
+    H = _curvatures(v, f, L, "extrapolate", 1e3).mean
+    if not np.isfinite(H).all():
+        raise InputError("values", "contains NaN or inf")
     lo, hi = np.quantile(H, [winsorise, 1.0 - winsorise])
-    return heat_smooth(v, f, np.clip(H, lo, hi), sigma=sigma)
+    return _heat_step(L, M, np.clip(H, lo, hi), sigma, 1e-4)
 
 
 def log_abs(x: np.ndarray, eps: float | None = None) -> np.ndarray:

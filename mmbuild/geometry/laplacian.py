@@ -286,8 +286,6 @@ def heat_smooth(vertices: np.ndarray, faces: np.ndarray, values: np.ndarray, *, 
     (n,) or (n, p) float64
         The same shape as ``values``.
     """
-    from scipy.sparse.linalg import LinearOperator, cg
-
     v, f = as_vertices_faces(vertices, faces)
     x = np.asarray(values, dtype=np.float64)
     if x.shape[:1] != (v.shape[0],) or x.ndim > 2:
@@ -297,6 +295,13 @@ def heat_smooth(vertices: np.ndarray, faces: np.ndarray, values: np.ndarray, *, 
     if not sigma > 0:
         raise InputError("sigma", f"must be positive, got {sigma}")
     L, M = cotangent_laplacian(v, f, mass="lumped")
+    return _heat_step(L, M, x, sigma, rtol)
+
+
+def _heat_step(L, M, x: np.ndarray, sigma: float, rtol: float) -> np.ndarray:
+    # :func:`heat_smooth`'s solve, given the mesh's lumped-mass cotangent matrices
+    from scipy.sparse.linalg import LinearOperator, cg
+
     A = (M + (0.5 * sigma ** 2) * L).tocsr()
     inv_d = 1.0 / A.diagonal()
     pre = LinearOperator(A.shape, matvec=lambda r: inv_d * r.ravel(), dtype=np.float64)
