@@ -113,14 +113,6 @@ PLACEMENT_SURVIVORS = 20
 #: reference cropped above the mouth lost its true start on a larger head, 134 mm off).
 PLACEMENT_PRUNE_AFTER = 2
 
-#: Distinct poses of :func:`rigid_placement` that take all fifteen point-to-plane steps (the
-#: closest after five; the others stop there). With two (was all six), the landmark error of
-#: 40 ICT-FaceKit registrations (four samples of ten hard scans) went 3.942 / 3.036 / 3.270 /
-#: 3.602 -> 3.948 / 3.040 / 3.272 / 3.589 mm (6 of the 40 placements moved by more than
-#: 0.5 mm, the registration's own rigid steps took them to the same fit), and the search took
-#: 0.70-0.86 of its time (three alternating runs in one process).
-PLACEMENT_FINALISTS = 2
-
 
 @dataclass(frozen=True, eq=False)
 class RigidPlacement:
@@ -262,14 +254,12 @@ def rigid_placement(ref_vertices: np.ndarray, ref_faces: np.ndarray, scan_vertic
     along either of its two main axes). The ``keep`` best distinct poses after a coarse
     point-to-point pass on a quarter of the samples (all starts at once, the best
     ``PLACEMENT_SURVIVORS`` going on after ``PLACEMENT_PRUNE_AFTER`` (two) iterations:
-    :func:`_coarse_icp`) are refined (point-to-point, then point-to-plane with the scale; the
-    ``PLACEMENT_FINALISTS`` closest after five of those steps take ten more), and the one whose
-    reference surface lies closest to the scan wins. (The pruning and the deduplication left the
-    landmark error of 40 ICT registrations within 0.01 mm and cut the search's cost about in
-    half.) The scan
-    may be in any orientation and carry more (head, neck, shoulders) or less (a cropped
-    forehead) than the reference; both are in millimetres, so the scale is searched only
-    within ``scale_range``.
+    :func:`_coarse_icp`) are refined (point-to-point, then point-to-plane with the scale), and
+    the one whose reference surface lies closest to the scan wins. (The pruning and the
+    deduplication left the landmark error of 40 ICT registrations within 0.01 mm and cut the
+    search's cost about in half.) The scan may be in any orientation and carry more (head,
+    neck, shoulders) or less (a cropped forehead) than the reference; both are in millimetres,
+    so the scale is searched only within ``scale_range``.
 
     Parameters
     ----------
@@ -386,15 +376,10 @@ def rigid_placement(ref_vertices: np.ndarray, ref_faces: np.ndarray, scan_vertic
             found.append((Rc[h], c_h))
             if len(found) == keep:
                 break
-    # each pose: point-to-point steps, then point-to-plane ones; only the ``PLACEMENT_FINALISTS``
-    # closest after five of those take the other ten
-    fits = []
-    for R, c in found:
-        fit = plane_icp(*icp(R, 1.0, c - R @ cX, fine, scan_fine, 5, False), fine, scan_fine, 5)
-        fits.append((score(*fit, fine, scan_fine)[0], len(fits), fit))
     best = None
-    for _, _, fit in sorted(fits, key=lambda x: x[:2])[:PLACEMENT_FINALISTS]:
-        fit = plane_icp(*fit, fine, scan_fine, 10)
+    for R, c in found:
+        s, t = 1.0, c - R @ cX
+        fit = plane_icp(*icp(R, s, t, fine, scan_fine, 5, False), fine, scan_fine, 15)
         sc, ov = score(*fit, fine, scan_fine)
         if best is None or sc < best[0]:
             best = (sc, ov, fit)
