@@ -253,13 +253,16 @@ def _cmd_correspond(args) -> int:
 
     first = []
     if ref_src is None and method == "register" and len(todo) >= STEPPING_STONE_MIN:
-        ref, first, todo, via = _cli_stepping_stone(todo, load, out / "eigenbasis", skip)
+        ref, first, todo, via = _cli_stepping_stone(todo, load, out / "eigenbasis", skip,
+                                                    color_weight=args.color_weight, shape_weight=args.shape_weight)
         if via is not None:
             ref_label = f"{via} (its landmarks from {ref_label})"
     done = first + transfer_to_each(ref, todo, load, k=args.k, mode="register" if method == "register" else
                             "groupwise" if args.groupwise else "pairwise",
                             orthonormal=args.orthonormal, refine=args.refine, gmds=method == "gmds",
-                            cache_dir=out / "eigenbasis", progress=progress(not args.quiet), on_fault=skip)
+                            cache_dir=out / "eigenbasis", progress=progress(not args.quiet), on_fault=skip,
+                            color_weight=args.color_weight,
+                            shape_weight=None if ref.name == SHIPPED_REFERENCE_NAME else args.shape_weight)
     mode = ("pairwise functional maps + GMDS" if method == "gmds" else "registration" if method == "register"
             else f"{'groupwise' if args.groupwise else 'pairwise'} functional maps")
     for src, r in done:
@@ -275,7 +278,7 @@ def _cmd_correspond(args) -> int:
     return 0 if done or not todo else 1
 
 
-def _cli_stepping_stone(todo: list, load, cache_dir, skip):
+def _cli_stepping_stone(todo: list, load, cache_dir, skip, *, color_weight: float, shape_weight: float):
     """The build's stepping stone (:func:`mmbuild.correspond.transfer.stepping_stone`) for
     ``mmbuild correspond``: returns (reference, [(src, transfer)] done, scans left, the stone's
     name or ``None``)."""
@@ -284,11 +287,13 @@ def _cli_stepping_stone(todo: list, load, cache_dir, skip):
 
     shipped = shipped_reference()
     a, b = todo[0], todo[1]
-    first = transfer_to_each(shipped, [a], load, mode="register", cache_dir=cache_dir, on_fault=skip)
+    first = transfer_to_each(shipped, [a], load, mode="register", cache_dir=cache_dir, on_fault=skip,
+                             color_weight=color_weight)
     if not first:
         return shipped, [], todo[1:], None
     try:
-        st = stepping_stone(load(a).replace(landmarks=first[0][1].landmarks), load(b), cache_dir=cache_dir)
+        st = stepping_stone(load(a).replace(landmarks=first[0][1].landmarks), load(b), cache_dir=cache_dir,
+                            color_weight=color_weight, shape_weight=shape_weight)
     except SCAN_FAULTS as exc:
         log.warning("stepping stone %s not tried (%s: %s): the shipped reference for every scan", a.name, b.name, exc)
         return shipped, first, todo[1:], None
@@ -631,6 +636,11 @@ def build_parser() -> argparse.ArgumentParser:
     co.add_argument("--refine", action=argparse.BooleanOptionalAction, default=True, help="ZoomOut refinement")
     co.add_argument("--k", type=_positive_int(4, 500), default=30, help="functional map size")
     co.add_argument("--all", action="store_true", help="also map the other landmarked scans")
+    co.add_argument("--color-weight", dest="color_weight", type=_number(0, 100), default=3.0,
+                    help="register: mm per standard deviation of colour in the closest points (0: geometry only)")
+    co.add_argument("--shape-weight", dest="shape_weight", type=_number(0, 1000), default=60.0,
+                    help="register from a landmarked scan: mm per 1/50 mm^-1 of mean curvature (0: none; for a "
+                         "reference from another scanner)")
     co.set_defaults(func=_cmd_correspond)
 
     ft = command("fit", "fit a built model to new scans (robust ICP under the model prior)")

@@ -138,6 +138,14 @@ class CorrespondOptions(_Section):
     extrinsic : bool
         Refine the transferred landmarks by registering the reference onto each scan
         (:func:`mmbuild.correspond.register.register_to_scan`).
+    color_weight : float
+        ``"register"``: millimetres per standard deviation of appearance in the closest-point
+        search (0: geometry only, and the scans' colours are not sampled).
+    shape_weight : float
+        ``"register"`` from a landmarked scan (or the stepping stone): millimetres per 1/50 mm^-1
+        of smoothed mean curvature in the closest-point search. Meant for scans from one source:
+        set 0 when the landmarked scan comes from another scanner than the others (their
+        curvature need not match). The shipped face never uses it.
     """
 
     _name = "correspond"
@@ -146,6 +154,8 @@ class CorrespondOptions(_Section):
     orthonormal: bool = _opt(False, "bool")
     refine: bool = _opt(True, "bool")
     extrinsic: bool = _opt(False, "bool")
+    color_weight: float = _opt(3.0, "float", 0.0, 100.0)
+    shape_weight: float = _opt(60.0, "float", 0.0, 1000.0)
 
 
 @dataclass(frozen=True)

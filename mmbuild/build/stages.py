@@ -226,7 +226,7 @@ def correspond_stage(ctx: StageContext, scans: list[Scan]) -> tuple[dict, set]:
     ckey = {"ref": source_key(ref.source) if ref is not None else ref_mesh.source, "mode": c.mode,
             "k": c.k, "ortho": c.orthonormal, "refine": refine, "v": CACHE_VERSION,
             "landmarks": "barycentric", "spectral_every": list(SPECTRAL_EVERY),
-            "extrinsic": c.extrinsic, "cv": CORRESPOND_VERSION}
+            "extrinsic": c.extrinsic, "cv": CORRESPOND_VERSION, "weights": [c.color_weight, c.shape_weight]}
 
     def fault(item, exc):
         ctx.faults.record(item[0], "correspond", exc)
@@ -294,7 +294,8 @@ def _stepping_stone(ctx: StageContext, shipped: TexturedMesh, ckey: dict, need: 
     info = json.loads(f.read_text()) if f.exists() else {}
     if info.get("key") != key:
         try:
-            st = stepping_stone(mesh_a, _load_checked(b, cfg, landmarks=False), cache_dir=paths.eigenbasis)
+            st = stepping_stone(mesh_a, _load_checked(b, cfg, landmarks=False), cache_dir=paths.eigenbasis,
+                                color_weight=cfg.correspond.color_weight, shape_weight=cfg.correspond.shape_weight)
         except SCAN_FAULTS as exc:
             log.warning("stepping stone %s not tried (%s: %s): the shipped reference for every scan", a.name,
                         b.name, exc)
@@ -324,7 +325,7 @@ def _transfer_cached(ctx: StageContext, ref_mesh: TexturedMesh, ckey: dict, need
     dict[str, (L, 3) float64]
         By scan name.
     """
-    from mmbuild.correspond.transfer import transfer_to_each
+    from mmbuild.correspond.transfer import SHIPPED_REFERENCE_NAME, transfer_to_each
 
     cfg, paths, c = ctx.cfg, ctx.paths, ctx.cfg.correspond
     result, todo = {}, []
@@ -349,7 +350,8 @@ def _transfer_cached(ctx: StageContext, ref_mesh: TexturedMesh, ckey: dict, need
     done = transfer_to_each(ref_mesh, todo, load, k=c.k,
                             mode="pairwise" if c.mode == "gmds" else c.mode, orthonormal=c.orthonormal,
                             refine=_refine(c), extrinsic=c.extrinsic, gmds=c.mode == "gmds",
-                            cache_dir=paths.eigenbasis, engine=ctx.engine, on_fault=fault)
+                            cache_dir=paths.eigenbasis, engine=ctx.engine, on_fault=fault, color_weight=c.color_weight,
+                            shape_weight=None if ref_mesh.name == SHIPPED_REFERENCE_NAME else c.shape_weight)
     for (s, key), tr in done:
         _save_transfer(paths, s, key, tr)
         result[s.name] = tr.landmarks

@@ -206,11 +206,12 @@ def registration_reference(reference: TexturedMesh, *,
     return _WORK.get(key, compute)
 
 
-def registration_basis(reference: TexturedMesh, *, cache_dir=None) -> Eigenbasis:
+def registration_basis(reference: TexturedMesh, *, cache_dir=None,
+                       copy_vertices: int = REGISTER_REFERENCE_VERTICES) -> Eigenbasis:
     """The eigenbasis :func:`register_landmarks` deforms ``reference`` in (that of
-    :func:`registration_reference`'s mesh, ``REGISTRATION_BASIS`` pairs; cached on disk in
-    ``cache_dir`` when given)."""
-    w = registration_reference(reference).mesh
+    :func:`registration_reference`'s mesh for ``copy_vertices``, ``REGISTRATION_BASIS`` pairs;
+    cached on disk in ``cache_dir`` when given)."""
+    w = registration_reference(reference, copy_vertices=copy_vertices).mesh
     return cached_eigenbasis(w.vertices, w.faces, k=REGISTRATION_BASIS, cache_dir=cache_dir)
 
 
@@ -603,11 +604,13 @@ def register_landmarks(reference: TexturedMesh, scan: TexturedMesh, *, k_basis: 
         starts.append(procrustes(reference.landmarks, guess, scale=True))
     _, lm_face, lm_bary = closest_points(W.vertices, W.faces, W.landmarks)
     K = basis.evecs.shape[1]
-    scan_colors = _colors(scan)
+    # (no appearance term: the scan's colours are not sampled)
+    scan_colors = _colors(scan) if color_weight > 0 else None
     regs = [register_to_scan(W.vertices, W.faces, basis.evecs, lm_face, lm_bary, scan.vertices,
                              scan.faces, st.apply(W.vertices),
                              schedule=[q for q in schedule if q <= K] or [K], scale=True,
-                             smooth=REGISTER_SMOOTH, ref_colors=work.colors, scan_colors=scan_colors,
+                             smooth=REGISTER_SMOOTH, ref_colors=work.colors if color_weight > 0 else None,
+                             scan_colors=scan_colors,
                              color_weight=color_weight, shape_weight=shape_weight)
             for st in starts]
     # of the two, the one whose landmarks agree with the shipped face's
@@ -671,7 +674,8 @@ class SteppingStone:
     departure_stone: float
 
 
-def stepping_stone(stone: TexturedMesh, second: TexturedMesh, *, cache_dir=None) -> SteppingStone:
+def stepping_stone(stone: TexturedMesh, second: TexturedMesh, *, cache_dir=None,
+                   color_weight: float = REGISTER_COLOR_WEIGHT, shape_weight: float | None = None) -> SteppingStone:
     """With no landmarked scan: is a scan landmarked from the shipped face (the stone) a better
     reference for the other scans than the shipped face itself?
 
@@ -688,6 +692,11 @@ def stepping_stone(stone: TexturedMesh, second: TexturedMesh, *, cache_dir=None)
         Another scan (its landmarks, if any, are not used).
     cache_dir : path-like, optional
         Eigenbasis cache.
+    color_weight : float
+        As :func:`register_landmarks`, for both registrations.
+    shape_weight : float, optional
+        As :func:`register_landmarks`, for the stone's registration (the shipped face's has
+        none: its curvature is a synthetic face's, no scanner's).
 
     Returns
     -------
@@ -704,8 +713,9 @@ def stepping_stone(stone: TexturedMesh, second: TexturedMesh, *, cache_dir=None)
     ship_basis = registration_basis(shipped, cache_dir=cache_dir)
     # the stone's eigenpairs and registration beside the shipped face's registration, a core each
     with threadpool_limits(1), ThreadPoolExecutor(1, thread_name_prefix="mmbuild-stone") as pool:
-        from_stone = pool.submit(register_landmarks, stone, second, cache_dir=cache_dir)
-        tr_ship = register_landmarks(shipped, second, basis=ship_basis)
+        from_stone = pool.submit(register_landmarks, stone, second, cache_dir=cache_dir, color_weight=color_weight,
+                                 shape_weight=shape_weight)
+        tr_ship = register_landmarks(shipped, second, basis=ship_basis, color_weight=color_weight)
         tr_stone = from_stone.result()
     d_ship = registration_departure(shipped, second, tr_ship)
     d_stone = registration_departure(stone, second, tr_stone)
@@ -716,7 +726,9 @@ def stepping_stone(stone: TexturedMesh, second: TexturedMesh, *, cache_dir=None)
 
 def transfer_to_each(reference: TexturedMesh, items: list, load, *, k: int = 30, mode: str = "pairwise",
                      orthonormal: bool = False, refine: bool = True, extrinsic: bool = False, gmds: bool = False,
-                     cache_dir=None, progress=None, engine=None, on_fault=None) -> list:
+                     cache_dir=None, progress=None, engine=None, on_fault=None,
+                     color_weight: float = REGISTER_COLOR_WEIGHT, shape_weight: float | None = None,
+                     reference_vertices: int = REGISTER_REFERENCE_VERTICES) -> list:
     """:func:`transfer_landmarks` from ``reference`` to a collection of scans, one bad scan
     recorded and skipped.
 
@@ -744,6 +756,8 @@ def transfer_to_each(reference: TexturedMesh, items: list, load, *, k: int = 30,
     on_fault : callable, optional
         ``on_fault(item, exc)`` for a scan that cannot be loaded or mapped (one of
         :data:`mmbuild.errors.SCAN_FAULTS`); without it the error is raised.
+    color_weight, shape_weight, reference_vertices
+        As :func:`register_landmarks` (``mode="register"`` only).
 
     Returns
     -------
@@ -771,9 +785,11 @@ def transfer_to_each(reference: TexturedMesh, items: list, load, *, k: int = 30,
         return done
 
     if mode == "register":
-        basis = registration_basis(reference, cache_dir=cache_dir)
+        basis = registration_basis(reference, cache_dir=cache_dir, copy_vertices=reference_vertices)
+        knobs = {"color_weight": color_weight, "shape_weight": shape_weight, "reference_vertices": reference_vertices}
         # (thread-safe, and NumPy and k-d tree queries release Python's lock: a scan per core)
-        return per_scan(partial(_register_one, reference, basis, load), "correspond: registration", threaded=True)
+        return per_scan(partial(_register_one, reference, basis, load, knobs), "correspond: registration",
+                        threaded=True)
     ref_spec = spectrum(reference, cache_dir=cache_dir)
     if mode == "groupwise":
         loaded = eng.try_map(partial(_load_with_spectrum, load, cache_dir), items, desc="correspond: spectra")
@@ -793,8 +809,8 @@ def transfer_to_each(reference: TexturedMesh, items: list, load, *, k: int = 30,
                     "correspond: maps")
 
 
-def _register_one(reference, basis, load, item):
-    return register_landmarks(reference, load(item), basis=basis)
+def _register_one(reference, basis, load, knobs, item):
+    return register_landmarks(reference, load(item), basis=basis, **knobs)
 
 
 def _load_with_spectrum(load, cache_dir, item):

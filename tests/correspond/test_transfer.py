@@ -336,6 +336,29 @@ def test_dense_reference_is_registered_as_a_copy(faces):
         register_landmarks(ref, scans[0], reference_vertices=2500, basis=registration_basis(faces[1].mesh))
 
 
+def test_registration_knobs_reach_each_scan_and_colours_go_unused_at_weight_0(faces):
+    """`transfer_to_each(mode="register")` passes its registration knobs to each scan's
+    `register_landmarks` (same answers), and at ``color_weight=0`` a scan's colours play no part
+    (same answers with the texture stripped); the build's defaults are the library's."""
+    from mmbuild.build.config import CorrespondOptions
+    from mmbuild.correspond.transfer import (REGISTER_COLOR_WEIGHT, REGISTER_SHAPE_WEIGHT, register_landmarks,
+                                             transfer_to_each)
+
+    assert (CorrespondOptions().color_weight, CorrespondOptions().shape_weight) == (REGISTER_COLOR_WEIGHT,
+                                                                                  REGISTER_SHAPE_WEIGHT)
+    ref, scan = faces[0].mesh, faces[1].mesh.replace(landmarks=None)
+    assert scan.has_texture
+    knobs = {"color_weight": 0.0, "shape_weight": 0.0, "reference_vertices": 2500}
+    (_, each), = transfer_to_each(ref, [scan], lambda m: m, mode="register", **knobs)
+    direct = register_landmarks(ref, scan, **knobs)
+    bare = register_landmarks(ref, scan.replace(texture=None, uv=None, faces_uv=None), **knobs)
+    for other in (direct, bare):
+        np.testing.assert_allclose(each.landmarks, other.landmarks, atol=1e-9)
+        np.testing.assert_array_equal(each.p2p_rs, other.p2p_rs)
+    coloured = register_landmarks(ref, scan, shape_weight=0.0, reference_vertices=2500)
+    assert np.abs(coloured.landmarks - each.landmarks).max() > 1e-3  # the weight does act
+
+
 def test_registration_from_the_shipped_reference(faces):
     """The shipped synthetic face registered onto posed synthetic scans of other people."""
     from mmbuild.correspond.transfer import register_landmarks, shipped_reference
@@ -374,6 +397,14 @@ def test_cli_correspond_without_any_landmarks(tmp_path, capfd):
         assert not (tmp_path / "out" / f"s{i}.fmap.npy").exists()
     assert main(["correspond", str(scans), "-o", str(tmp_path / "o2"), "-q", "--groupwise"]) == 2
     assert "--groupwise" in capfd.readouterr().err
+    # geometry only: other landmarks, as near the truth
+    assert main(["correspond", str(scans), "-o", str(tmp_path / "geo"), "-q", "--color-weight", "0"]) == 0
+    for i, f in enumerate(faces):
+        lm, geo = (load_landmarks(tmp_path / d / f"s{i}.ljson") for d in ("out", "geo"))
+        assert np.abs(geo - lm).max() > 1e-3 and np.linalg.norm(geo - f.mesh.landmarks, axis=1).mean() < 2.5
+    with pytest.raises(SystemExit) as e:
+        main(["correspond", str(scans), "-o", str(tmp_path / "o3"), "--shape-weight", "-1"])
+    assert e.value.code == 2 and "--shape-weight" in capfd.readouterr().err
 
 
 def test_cli_correspond_goes_through_a_stepping_stone(tmp_path, capfd):

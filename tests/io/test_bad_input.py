@@ -436,6 +436,7 @@ def test_bad_configuration_is_refused_before_any_scan_is_read(tmp_path, capfd):
                       ("[sound]\nlevel = 1", "[sound]"), ('[flow]\nchannels = ["sound"]', "flow.channels"),
                       ("[template]\ncoverage = 1.5", "template.coverage"),
                       ("[model]\nn_components = 0", "model.n_components"),
+                      ("[correspond]\nshape_weight = -1", "correspond.shape_weight"),
                       ("flow_rounds = 1", "'flow_rounds' is now 'flow.rounds'"),
                       ('[align]\nfeature_matches = true\n[correspond]\nmode = "register"',
                        "align.feature_matches: needs functional maps")):
