@@ -474,7 +474,8 @@ def register_to_scan(ref_vertices: np.ndarray, ref_faces: np.ndarray, ref_evecs:
                      iterations: int = 4, samples: int = 3000, rigid_iterations: int = 6, seed: int = 0,
                      smooth: float = 1e-3, scale: bool = False, margin: int = 2, ref_colors=None,
                      scan_colors=None, color_weight: float = 3.0, scan_points: int = 15000,
-                     tangential: float = 0.1, shape_weight: float = 0.0, shape_sigma: float = 4.0) -> Registration:
+                     tangential: float = 0.1, shape_weight: float = 0.0, shape_sigma: float = 4.0,
+                     similarity: bool = False) -> Registration:
     """Non-rigid registration of the reference onto a scan, started from a point map.
 
     Parameters
@@ -529,6 +530,13 @@ def register_to_scan(ref_vertices: np.ndarray, ref_faces: np.ndarray, ref_evecs:
         :func:`mmbuild.correspond.transfer.register_landmarks`).
     shape_sigma : float
         Smoothing length of that curvature (mm).
+    similarity : bool
+        Solve a rotation and scale with the displacement at every non-rigid iteration,
+        unpenalised (a per-iteration scale step of at most 5 %), so that a reference placed too
+        small or tilted is turned and scaled rather than bent: the displacement's penalty
+        otherwise keeps the rigid stage's scale, and point-to-plane rigid fits of two different
+        faces shrink the reference (ICT-FaceKit placements 0.82-0.86 of the landmarks'
+        similarity scale). Else the similarity stays that of the rigid stage.
 
     Returns
     -------
@@ -656,7 +664,31 @@ def register_to_scan(ref_vertices: np.ndarray, ref_faces: np.ndarray, ref_evecs:
             G[2 * k:, 2 * k:] += tangential * G0
             rhs = An.T @ bn + tangential * (A.T @ r).T.ravel()
             reg = smooth * np.trace(G) / (3 * k) * np.tile(np.arange(k, dtype=np.float64), 3)
-            D = np.linalg.solve(G + np.diag(reg), rhs).reshape(3, k).T
+            if not similarity:
+                D = np.linalg.solve(G + np.diag(reg), rhs).reshape(3, k).T
+                continue
+            # the similarity's rotation omega and scale sigma (about c) solved with the displacement,
+            # unpenalised, then moved into ``base``: a face placed too small or tilted is not left to
+            # the penalised displacement to correct (the constant eigenfunction carries translation)
+            c = base[rows].mean(axis=0)
+            q_ = base[rows] - c
+            Bn = np.column_stack([np.cross(q_, nrm), (q_ * nrm).sum(1)])                 # (q, 4)
+            zero = np.zeros(len(q_))
+            Cs = [np.column_stack([zero, q_[:, 2], -q_[:, 1], q_[:, 0]]),                # point-to-point rows
+                  np.column_stack([-q_[:, 2], zero, q_[:, 0], q_[:, 1]]),                # of omega x q + sigma q
+                  np.column_stack([q_[:, 1], -q_[:, 0], zero, q_[:, 2]])]
+            GB = An.T @ Bn + tangential * np.vstack([A.T @ Ca for Ca in Cs])
+            BB = Bn.T @ Bn + tangential * sum(Ca.T @ Ca for Ca in Cs)
+            full = np.block([[G + np.diag(reg), GB], [GB.T, BB + 1e-9 * np.trace(BB) * np.eye(4)]])
+            u = np.linalg.solve(full, np.concatenate([rhs, Bn.T @ bn + tangential * sum(
+                Ca.T @ r[:, a] for a, Ca in enumerate(Cs))]))
+            D = u[:3 * k].reshape(3, k).T
+            w_, sig = u[3 * k:3 * k + 3], float(np.clip(u[-1], -0.05, 0.05))
+            th = np.linalg.norm(w_)
+            K = np.array([[0, -w_[2], w_[1]], [w_[2], 0, -w_[0]], [-w_[1], w_[0], 0]]) / (th or 1.0)
+            dR = np.eye(3) + np.sin(th) * K + (1 - np.cos(th)) * K @ K
+            base = c + (1.0 + sig) * (base - c) @ dR.T
+            R_all, s_all = dR @ R_all, s_all * (1.0 + sig)
     Y = base + Phi[:, :len(D)] @ D
     rows, tgt, nrm, frac, rms = pairs(Y, vertex_normals(Y, ref_faces))
     lm = np.einsum("lc,lcd->ld", np.asarray(lm_bary, dtype=np.float64), Y[np.asarray(ref_faces)[lm_face]])

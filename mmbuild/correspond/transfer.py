@@ -91,6 +91,17 @@ REGISTER_ONLY_SCHEDULE = (3, 6, 10, 16, 24, 32, 45, 60, 80, 100)
 #: a freer displacement lets the flat cheeks, jaw and sides slide along the scan.
 REGISTER_SMOOTH = 1e-2
 
+#: Whether :func:`register_landmarks` solves the registration's rotation and scale with its
+#: displacement (``similarity`` of :func:`mmbuild.correspond.register.register_to_scan`). Not by
+#: default: it helps where the rigid search placed the reference too small (ICT-FaceKit, one
+#: reference placed at 0.82-0.86 of the landmarks' similarity scale, jaw 10-15 mm off) and
+#: costs a little elsewhere. Landmark error of hard ICT registrations, scan 0 onto ten others, six
+#: samples: 3.942 / 3.036 / 3.270 / 3.602 / 2.854 / 2.799 -> 4.101 / 2.886 / 3.034 / 2.932 / 2.914 /
+#: 2.826 mm (mean 3.25 -> 3.12); issue 12's benchmark (20 people, the first sample's reference):
+#: one landmarked 3.01 -> 3.13 mm spread, 3.65 -> 3.75 mm landmark error; none 3.03 -> 3.24 and
+#: 4.62 -> 5.06 mm.
+REGISTER_SIMILARITY = False
+
 #: With no landmarked scan, at least this many scans to land before the build tries a stepping
 #: stone: the shipped face registered onto the first scan, then that scan, with those landmarks,
 #: onto the others, where it is nearer them than the shipped face is (:func:`registration_departure`
@@ -611,7 +622,7 @@ def register_landmarks(reference: TexturedMesh, scan: TexturedMesh, *, k_basis: 
                              schedule=[q for q in schedule if q <= K] or [K], scale=True,
                              smooth=REGISTER_SMOOTH, ref_colors=work.colors if color_weight > 0 else None,
                              scan_colors=scan_colors,
-                             color_weight=color_weight, shape_weight=shape_weight)
+                             color_weight=color_weight, shape_weight=shape_weight, similarity=REGISTER_SIMILARITY)
             for st in starts]
     # of the two, the one whose landmarks agree with the shipped face's
     reg = regs[0] if guess is None else min(

@@ -93,6 +93,27 @@ def test_curvature_features_pull_a_remeshed_face_into_place(two_faces, dx):
     assert err[20.0].mean() < 0.5 * err[0.0].mean()
 
 
+def test_the_similarity_solved_with_the_displacement_undoes_a_placement_too_small(two_faces):
+    """The same face remeshed, moved and 1.15 times larger, started from a map of the reference
+    at its own size (as the rigid search leaves two different faces, too small): with
+    ``similarity`` the rotation and scale are solved with the displacement and the scale is
+    found; without, the penalised displacement only partly stretches the face."""
+    ref, moved, basis, lm_face, lm_bary, init = _moved_remesh(two_faces, 0.0)
+    c = moved.vertices.mean(axis=0)
+    big = moved.replace(vertices=c + 1.15 * (moved.vertices - c), landmarks=c + 1.15 * (moved.landmarks - c))
+    err, scale = {}, {}
+    for on in (False, True):
+        reg = register_to_scan(ref.vertices, ref.faces, basis.evecs, lm_face, lm_bary, big.vertices, big.faces,
+                               init, schedule=(3, 6, 10, 20, 30), scale=True, smooth=1e-2, similarity=on)
+        err[on] = np.linalg.norm(reg.landmarks - big.landmarks, axis=1).mean()
+        scale[on] = reg.scale
+        assert np.allclose(reg.rotation @ reg.rotation.T, np.eye(3), atol=1e-9)
+    print(f"\nface 1.15x larger than placed: landmark error {err[True]:.2f} mm (scale {scale[True]:.3f}) with the "
+          f"similarity, {err[False]:.2f} mm (scale {scale[False]:.3f}) without")
+    assert abs(scale[True] - 1.15) < 0.03 and abs(scale[False] - 1.0) < 0.03
+    assert err[True] < 1.5 and err[True] < 0.6 * err[False]
+
+
 @pytest.mark.parametrize("angles", [(0.0, 0.0, 0.0), (25.0, -40.0, 10.0), (90.0, 0.0, 60.0), (0.0, 180.0, 0.0),
                                     (150.0, 70.0, -120.0)])
 def test_rigid_placement_finds_any_pose_without_landmarks(two_faces, angles):

@@ -139,8 +139,9 @@ def test_build_without_any_landmarks(tmp_path, gl_rasteriser, caplog):
     print(f"\nbuild, landmarked: {out[False].mean:.3f} mm; no landmarks at all (shipped reference): "
           f"{out[True].mean:.3f} mm (ratio {out[True].mean / out[False].mean:.2f})")
     assert any("shipped reference" in r.getMessage() for r in caplog.records)
-    # measured 0.874 vs 0.532 mm (1.65x) with the default registration (0.830 mm, 1.56x, in an
-    # earlier session; 0.911 mm, 1.71x, when rigid_placement refined only 2 of its 6 poses;
+    # measured 0.874 vs 0.532 mm (1.65x) with the default registration (0.862 mm, 1.62x, with
+    # REGISTER_SIMILARITY; 0.830 mm, 1.56x, in an earlier session; 0.911 mm, 1.71x, when
+    # rigid_placement refined only 2 of its 6 poses;
     # functional maps: 0.952 vs 0.512 mm, 1.86x): issue 12 asks for 1.5x, not reached yet; this
     # bound guards the shipped-reference build against regressions
     assert out[True].mean < 1.7 * out[False].mean
