@@ -261,8 +261,7 @@ def _cmd_correspond(args) -> int:
                             "groupwise" if args.groupwise else "pairwise",
                             orthonormal=args.orthonormal, refine=args.refine, gmds=method == "gmds",
                             cache_dir=out / "eigenbasis", progress=progress(not args.quiet), on_fault=skip,
-                            color_weight=args.color_weight,
-                            shape_weight=None if ref.name == SHIPPED_REFERENCE_NAME else args.shape_weight)
+                            color_weight=args.color_weight, shape_weight=args.shape_weight)
     mode = ("pairwise functional maps + GMDS" if method == "gmds" else "registration" if method == "register"
             else f"{'groupwise' if args.groupwise else 'pairwise'} functional maps")
     for src, r in done:

@@ -325,7 +325,7 @@ def _transfer_cached(ctx: StageContext, ref_mesh: TexturedMesh, ckey: dict, need
     dict[str, (L, 3) float64]
         By scan name.
     """
-    from mmbuild.correspond.transfer import SHIPPED_REFERENCE_NAME, transfer_to_each
+    from mmbuild.correspond.transfer import transfer_to_each
 
     cfg, paths, c = ctx.cfg, ctx.paths, ctx.cfg.correspond
     result, todo = {}, []
@@ -351,7 +351,7 @@ def _transfer_cached(ctx: StageContext, ref_mesh: TexturedMesh, ckey: dict, need
                             mode="pairwise" if c.mode == "gmds" else c.mode, orthonormal=c.orthonormal,
                             refine=_refine(c), extrinsic=c.extrinsic, gmds=c.mode == "gmds",
                             cache_dir=paths.eigenbasis, engine=ctx.engine, on_fault=fault, color_weight=c.color_weight,
-                            shape_weight=None if ref_mesh.name == SHIPPED_REFERENCE_NAME else c.shape_weight)
+                            shape_weight=c.shape_weight)
     for (s, key), tr in done:
         _save_transfer(paths, s, key, tr)
         result[s.name] = tr.landmarks

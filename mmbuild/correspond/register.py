@@ -338,8 +338,7 @@ def rigid_placement(ref_vertices: np.ndarray, ref_faces: np.ndarray, scan_vertic
             x = np.linalg.solve(H + 1e-9 * np.trace(H) * np.eye(7), A.T @ b)
             w_, tau, sig = x[:3], x[3:6], float(np.clip(x[6], -0.05, 0.05))
             th = np.linalg.norm(w_)
-            K = np.array([[0, -w_[2], w_[1]], [w_[2], 0, -w_[0]], [-w_[1], w_[0], 0]]) / (th or 1.0)
-            dR = np.eye(3) + np.sin(th) * K + (1 - np.cos(th)) * K @ K
+            dR = _rotation_step(w_)
             f = float(np.clip(s * (1.0 + sig), lo, hi)) / s
             R, s, t = dR @ R, s * f, f * (dR @ (t - c)) + c + tau
             if th < 1e-5 and np.linalg.norm(tau) < 1e-3 and abs(f - 1.0) < 1e-6:
@@ -413,6 +412,14 @@ class Registration:
     kept: float
     rotation: np.ndarray
     scale: float
+
+
+def _rotation_step(w: np.ndarray) -> np.ndarray:
+    """(3, 3) rotation of the rotation vector ``w`` (3,) (axis times angle, radians; Rodrigues),
+    the update of the linearised ICP steps."""
+    th = np.linalg.norm(w)
+    K = np.array([[0, -w[2], w[1]], [w[2], 0, -w[0]], [-w[1], w[0], 0]]) / (th or 1.0)
+    return np.eye(3) + np.sin(th) * K + (1 - np.cos(th)) * K @ K
 
 
 def _boundary(faces: np.ndarray, n: int, rings: int = 0) -> np.ndarray:
@@ -629,9 +636,7 @@ def register_to_scan(ref_vertices: np.ndarray, ref_faces: np.ndarray, ref_evecs:
             H += 1e-9 * np.trace(H) * np.eye(6)
             x = np.linalg.solve(H, A.T @ b + w_pp * P3.T @ (tgt - p).ravel())
             w_, tau = x[:3], x[3:]
-            th = np.linalg.norm(w_)
-            K = np.array([[0, -w_[2], w_[1]], [w_[2], 0, -w_[0]], [-w_[1], w_[0], 0]]) / (th or 1.0)
-            dR = np.eye(3) + np.sin(th) * K + (1 - np.cos(th)) * K @ K
+            dR = _rotation_step(w_)
             Y = (Y - c) @ dR.T + c + tau
             R_all = dR @ R_all
         rows, tgt, nrm, frac, rms = pairs(Y, vertex_normals(Y, ref_faces))
@@ -684,9 +689,7 @@ def register_to_scan(ref_vertices: np.ndarray, ref_faces: np.ndarray, ref_evecs:
                 Ca.T @ r[:, a] for a, Ca in enumerate(Cs))]))
             D = u[:3 * k].reshape(3, k).T
             w_, sig = u[3 * k:3 * k + 3], float(np.clip(u[-1], -0.05, 0.05))
-            th = np.linalg.norm(w_)
-            K = np.array([[0, -w_[2], w_[1]], [w_[2], 0, -w_[0]], [-w_[1], w_[0], 0]]) / (th or 1.0)
-            dR = np.eye(3) + np.sin(th) * K + (1 - np.cos(th)) * K @ K
+            dR = _rotation_step(w_)
             base = c + (1.0 + sig) * (base - c) @ dR.T
             R_all, s_all = dR @ R_all, s_all * (1.0 + sig)
     Y = base + Phi[:, :len(D)] @ D

@@ -620,8 +620,7 @@ def register_landmarks(reference: TexturedMesh, scan: TexturedMesh, *, k_basis: 
     regs = [register_to_scan(W.vertices, W.faces, basis.evecs, lm_face, lm_bary, scan.vertices,
                              scan.faces, st.apply(W.vertices),
                              schedule=[q for q in schedule if q <= K] or [K], scale=True,
-                             smooth=REGISTER_SMOOTH, ref_colors=work.colors if color_weight > 0 else None,
-                             scan_colors=scan_colors,
+                             smooth=REGISTER_SMOOTH, ref_colors=work.colors, scan_colors=scan_colors,
                              color_weight=color_weight, shape_weight=shape_weight, similarity=REGISTER_SIMILARITY)
             for st in starts]
     # of the two, the one whose landmarks agree with the shipped face's
@@ -768,7 +767,8 @@ def transfer_to_each(reference: TexturedMesh, items: list, load, *, k: int = 30,
         ``on_fault(item, exc)`` for a scan that cannot be loaded or mapped (one of
         :data:`mmbuild.errors.SCAN_FAULTS`); without it the error is raised.
     color_weight, shape_weight, reference_vertices
-        As :func:`register_landmarks` (``mode="register"`` only).
+        As :func:`register_landmarks` (``mode="register"`` only); ``shape_weight`` applies to a
+        reference that is a scan (the shipped face's registrations never use it).
 
     Returns
     -------
@@ -797,6 +797,8 @@ def transfer_to_each(reference: TexturedMesh, items: list, load, *, k: int = 30,
 
     if mode == "register":
         basis = registration_basis(reference, cache_dir=cache_dir, copy_vertices=reference_vertices)
+        if reference.name == SHIPPED_REFERENCE_NAME:
+            shape_weight = None  # (its own default: none)
         knobs = {"color_weight": color_weight, "shape_weight": shape_weight, "reference_vertices": reference_vertices}
         # (thread-safe, and NumPy and k-d tree queries release Python's lock: a scan per core)
         return per_scan(partial(_register_one, reference, basis, load, knobs), "correspond: registration",
