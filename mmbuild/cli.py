@@ -278,11 +278,10 @@ def _cmd_correspond(args) -> int:
 
 
 def _cli_stepping_stone(todo: list, load, cache_dir, skip, *, color_weight: float, shape_weight: float):
-    """The build's stepping stone (:func:`mmbuild.correspond.transfer.stepping_stone`) for
+    """The build's stepping stone (:func:`mmbuild.correspond.transfer.try_stepping_stone`) for
     ``mmbuild correspond``: returns (reference, [(src, transfer)] done, scans left, the stone's
     name or ``None``)."""
-    from mmbuild.correspond.transfer import shipped_reference, stepping_stone, transfer_to_each
-    from mmbuild.errors import SCAN_FAULTS
+    from mmbuild.correspond.transfer import shipped_reference, transfer_to_each, try_stepping_stone
 
     shipped = shipped_reference()
     a, b = todo[0], todo[1]
@@ -290,14 +289,10 @@ def _cli_stepping_stone(todo: list, load, cache_dir, skip, *, color_weight: floa
                              color_weight=color_weight)
     if not first:
         return shipped, [], todo[1:], None
-    try:
-        st = stepping_stone(load(a).replace(landmarks=first[0][1].landmarks), load(b), cache_dir=cache_dir,
-                            color_weight=color_weight, shape_weight=shape_weight)
-    except SCAN_FAULTS as exc:
-        log.warning("stepping stone %s not tried (%s: %s): the shipped reference for every scan", a.name, b.name, exc)
+    st = try_stepping_stone(load(a).replace(landmarks=first[0][1].landmarks), lambda: load(b), b.name,
+                            cache_dir=cache_dir, color_weight=color_weight, shape_weight=shape_weight)
+    if st is None:
         return shipped, first, todo[1:], None
-    log.info("registration departure onto %s: %.2f mm from the shipped reference, %.2f mm from %s", b.name,
-             st.departure_shipped, st.departure_stone, a.name)
     return st.reference, first + [(b, st.second)], todo[2:], (a.path.name if st.used else None)
 
 

@@ -265,7 +265,7 @@ def _stone_key(ckey: dict, s: Scan, landmarks: np.ndarray) -> dict:
 def _stepping_stone(ctx: StageContext, shipped: TexturedMesh, ckey: dict, need: list, fault):
     """With no landmarked scan: the first scan, landmarked from the shipped face, as the
     reference for the others when it is nearer the second scan than the shipped face is
-    (:func:`mmbuild.correspond.transfer.stepping_stone`; the choice is cached).
+    (:func:`mmbuild.correspond.transfer.try_stepping_stone`; the choice is cached).
 
     Returns
     -------
@@ -276,7 +276,7 @@ def _stepping_stone(ctx: StageContext, shipped: TexturedMesh, ckey: dict, need: 
         The first scan's landmarks from the shipped face (empty when it failed) and, once the
         choice is made, the second scan's from the chosen reference (cached with its key).
     """
-    from mmbuild.correspond.transfer import stepping_stone
+    from mmbuild.correspond.transfer import try_stepping_stone
 
     cfg, paths = ctx.cfg, ctx.paths
     a, b = need[0], need[1]
@@ -293,16 +293,11 @@ def _stepping_stone(ctx: StageContext, shipped: TexturedMesh, ckey: dict, need: 
     key = hash_json({**ckey, "a": source_key(a.source), "b": source_key(b.source)})
     info = json.loads(f.read_text()) if f.exists() else {}
     if info.get("key") != key:
-        try:
-            st = stepping_stone(mesh_a, _load_checked(b, cfg, landmarks=False), cache_dir=paths.eigenbasis,
-                                color_weight=cfg.correspond.color_weight, shape_weight=cfg.correspond.shape_weight)
-        except SCAN_FAULTS as exc:
-            log.warning("stepping stone %s not tried (%s: %s): the shipped reference for every scan", a.name,
-                        b.name, exc)
+        st = try_stepping_stone(mesh_a, lambda: _load_checked(b, cfg, landmarks=False), b.name,
+                                cache_dir=paths.eigenbasis, color_weight=cfg.correspond.color_weight,
+                                shape_weight=cfg.correspond.shape_weight)
+        if st is None:
             return None, got
-        log.info("registration departure onto %s: %.2f mm from the shipped reference, %.2f mm from %s: %s", b.name,
-                 st.departure_shipped, st.departure_stone, a.name,
-                 f"{a.name} is the reference of the others" if st.used else "the shipped reference for every scan")
         info = {"key": key, "stone": st.used, "departure_shipped": st.departure_shipped,
                 "departure_stone": st.departure_stone}
         f.parent.mkdir(parents=True, exist_ok=True)

@@ -38,7 +38,7 @@ from mmbuild.mesh import TexturedMesh, closest_points
 
 __all__ = ["Spectrum", "spectrum", "lifted_evecs", "LandmarkTransfer", "transfer_landmarks", "register_landmarks",
            "registration_departure", "RegistrationReference", "registration_reference", "registration_basis",
-           "SteppingStone", "stepping_stone",
+           "SteppingStone", "stepping_stone", "try_stepping_stone",
            "transfer_to_each", "shipped_reference", "SHIPPED_REFERENCE_NAME"]
 
 log = logging.getLogger(__name__)
@@ -732,6 +732,43 @@ def stepping_stone(stone: TexturedMesh, second: TexturedMesh, *, cache_dir=None,
     used = bool(d_stone < d_ship)
     return SteppingStone(used=used, reference=stone if used else shipped, second=tr_stone if used else tr_ship,
                          departure_shipped=d_ship, departure_stone=d_stone)
+
+
+def try_stepping_stone(stone: TexturedMesh, load_second, second_name: str, *, cache_dir=None,
+                       color_weight: float = REGISTER_COLOR_WEIGHT,
+                       shape_weight: float | None = None) -> SteppingStone | None:
+    """:func:`stepping_stone` onto the scan that ``load_second()`` loads, the choice logged; a
+    second scan that fails to load or register (:data:`mmbuild.errors.SCAN_FAULTS`) is logged
+    and answered by ``None`` (the shipped face is the reference of every scan).
+
+    Parameters
+    ----------
+    stone : TexturedMesh
+        As :func:`stepping_stone`.
+    load_second : callable
+        ``load_second() -> TexturedMesh``, the second scan.
+    second_name : str
+        Its name, for the log.
+    cache_dir, color_weight, shape_weight
+        As :func:`stepping_stone`.
+
+    Returns
+    -------
+    SteppingStone or None
+    """
+    from mmbuild.errors import SCAN_FAULTS
+
+    try:
+        st = stepping_stone(stone, load_second(), cache_dir=cache_dir, color_weight=color_weight,
+                            shape_weight=shape_weight)
+    except SCAN_FAULTS as exc:
+        log.warning("stepping stone %s not tried (%s: %s): the shipped reference for every scan", stone.name,
+                    second_name, exc)
+        return None
+    log.info("registration departure onto %s: %.2f mm from the shipped reference, %.2f mm from %s: %s", second_name,
+             st.departure_shipped, st.departure_stone, stone.name,
+             f"{stone.name} is the reference of the others" if st.used else "the shipped reference for every scan")
+    return st
 
 
 def transfer_to_each(reference: TexturedMesh, items: list, load, *, k: int = 30, mode: str = "pairwise",

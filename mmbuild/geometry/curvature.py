@@ -7,7 +7,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from mmbuild.errors import InputError
-from mmbuild.geometry.laplacian import _heat_step, as_vertices_faces, cotangent_laplacian, mixed_voronoi_areas
+from mmbuild.geometry.laplacian import as_vertices_faces, cotangent_laplacian, heat_smooth, mixed_voronoi_areas
 from mmbuild.geometry.topology import boundary_vertices, vertex_adjacency
 from mmbuild.mesh import vertex_normals
 
@@ -154,7 +154,7 @@ def smoothed_mean_curvature(vertices: np.ndarray, faces: np.ndarray, *, sigma: f
     if not np.isfinite(H).all():
         raise InputError("values", "contains NaN or inf")
     lo, hi = np.quantile(H, [winsorise, 1.0 - winsorise])
-    return _heat_step(L, M, np.clip(H, lo, hi), sigma, 1e-4)
+    return heat_smooth(v, f, np.clip(H, lo, hi), sigma=sigma, rtol=1e-4, laplacian=(L, M))
 
 
 def log_abs(x: np.ndarray, eps: float | None = None) -> np.ndarray:

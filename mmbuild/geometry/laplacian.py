@@ -262,7 +262,7 @@ def cotangent_laplacian(vertices: np.ndarray, faces: np.ndarray, *, mass: str = 
 
 
 def heat_smooth(vertices: np.ndarray, faces: np.ndarray, values: np.ndarray, *, sigma: float,
-                rtol: float = 1e-4) -> np.ndarray:
+                rtol: float = 1e-4, laplacian=None) -> np.ndarray:
     """Smooth per-vertex values over the surface: one backward-Euler heat step.
 
     Solves ``(M + t L) u = M x`` with ``t = sigma**2 / 2`` (lumped mass, cotangent
@@ -280,6 +280,9 @@ def heat_smooth(vertices: np.ndarray, faces: np.ndarray, values: np.ndarray, *, 
         Smoothing length in the units of ``vertices`` (> 0).
     rtol : float
         Relative residual at which the solver stops.
+    laplacian : (L (n, n), M (n, n)) sparse, optional
+        The mesh's ``cotangent_laplacian(vertices, faces, mass="lumped")``, when the caller
+        has it already (else computed here).
 
     Returns
     -------
@@ -294,12 +297,12 @@ def heat_smooth(vertices: np.ndarray, faces: np.ndarray, values: np.ndarray, *, 
         raise InputError("values", "contains NaN or inf")
     if not sigma > 0:
         raise InputError("sigma", f"must be positive, got {sigma}")
-    L, M = cotangent_laplacian(v, f, mass="lumped")
-    return _heat_step(L, M, x, sigma, rtol)
-
-
-def _heat_step(L, M, x: np.ndarray, sigma: float, rtol: float) -> np.ndarray:
-    # :func:`heat_smooth`'s solve, given the mesh's lumped-mass cotangent matrices
+    if laplacian is None:
+        L, M = cotangent_laplacian(v, f, mass="lumped")
+    else:
+        L, M = laplacian
+        if L.shape != (len(v), len(v)) or M.shape != (len(v), len(v)):
+            raise InputError("laplacian", f"must be two ({len(v)}, {len(v)}) matrices, got {L.shape} and {M.shape}")
     from scipy.sparse.linalg import LinearOperator, cg
 
     A = (M + (0.5 * sigma ** 2) * L).tocsr()

@@ -167,6 +167,25 @@ def test_registration_departure_known_answers(faces):
         registration_departure(ref, moved, ident, radius=1e-3)
 
 
+def test_a_second_scan_that_fails_to_load_leaves_the_shipped_reference(caplog):
+    """try_stepping_stone: a second scan that cannot be loaded is no choice (None, the shipped
+    face for every scan), logged with both scans named; the stone is not registered."""
+    import logging
+
+    from mmbuild.correspond.transfer import try_stepping_stone
+    from mmbuild.errors import InputError
+
+    stone = synth.make_face(seed=3, n_vertices=3000, name="a0").mesh
+
+    def broken():
+        raise InputError("b1.obj", "has no faces")
+
+    with caplog.at_level(logging.WARNING, logger="mmbuild.correspond.transfer"):
+        assert try_stepping_stone(stone, broken, "b1") is None
+    said = [r.getMessage() for r in caplog.records]
+    assert any("stepping stone a0 not tried (b1: b1.obj: has no faces)" in m for m in said), said
+
+
 def test_no_landmarks_one_person_goes_through_a_stepping_stone(tmp_path, gl_rasteriser, caplog):
     """Three unlandmarked scans of one person far from the mean face: the first, landmarked from
     the shipped face, is nearer the others than the shipped face is, so it lands them, and they
@@ -179,7 +198,7 @@ def test_no_landmarks_one_person_goes_through_a_stepping_stone(tmp_path, gl_rast
                              name=f"p{i}") for i in range(3)]
     scans = [f.mesh.replace(name=f"p{i}", landmarks=None) for i, f in enumerate(faces)]
     cfg = BuildConfig.from_dict({"uv.size": 256, "template.spacing": 2.0})
-    with caplog.at_level(logging.INFO, logger="mmbuild.build"):
+    with caplog.at_level(logging.INFO, logger="mmbuild"):
         res = build(scans, tmp_path / "b", cfg, rasteriser=gl_rasteriser)
     assert len(res.names) == 3 and not res.failed
     said = [r.getMessage() for r in caplog.records if "registration departure" in r.getMessage()]

@@ -272,6 +272,9 @@ def test_heat_smooth_attenuates_a_plane_wave_as_backward_euler():
     c, s_ = np.cos(0.7), np.sin(0.7)
     R = np.array([[1, 0, 0], [0, c, -s_], [0, s_, c]])
     np.testing.assert_allclose(heat_smooth(v @ R.T + 5.0, f, wave, sigma=sigma), one, atol=1e-6)
+    # the caller's own cotangent matrices give the same step
+    np.testing.assert_array_equal(heat_smooth(v, f, wave, sigma=sigma,
+                                              laplacian=cotangent_laplacian(v, f, mass="lumped")), one)
 
 
 def test_heat_smooth_validation():
@@ -282,3 +285,6 @@ def test_heat_smooth_validation():
         heat_smooth(v, f, np.full(len(v), np.nan), sigma=1.0)
     with pytest.raises(InputError, match="sigma: must be positive"):
         heat_smooth(v, f, np.ones(len(v)), sigma=0.0)
+    L, M = cotangent_laplacian(v, f, mass="lumped")
+    with pytest.raises(InputError, match=r"laplacian: must be two \(162, 162\) matrices, got \(161, 161\)"):
+        heat_smooth(v, f, np.ones(len(v)), sigma=1.0, laplacian=(L[:-1, :-1], M[:-1, :-1]))
