@@ -31,7 +31,7 @@ from mmbuild.correspond.fmaps.groupwise import groupwise_maps
 from mmbuild.correspond.fmaps.pairwise import descriptor_coefficients, pairwise_map
 from mmbuild.correspond.fmaps.pointmaps import p2p_from_fmap
 from mmbuild.correspond.fmaps.refine import zoomout
-from mmbuild.errors import InputError
+from mmbuild.errors import SCAN_FAULTS, InputError
 from mmbuild.geometry.laplacian import Eigenbasis, cached_eigenbasis
 from mmbuild.memo import ContentCache, content_key
 from mmbuild.mesh import TexturedMesh, closest_points
@@ -756,8 +756,6 @@ def try_stepping_stone(stone: TexturedMesh, load_second, second_name: str, *, ca
     -------
     SteppingStone or None
     """
-    from mmbuild.errors import SCAN_FAULTS
-
     try:
         st = stepping_stone(stone, load_second(), cache_dir=cache_dir, color_weight=color_weight,
                             shape_weight=shape_weight)

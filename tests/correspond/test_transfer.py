@@ -366,6 +366,10 @@ def test_registration_knobs_reach_each_scan_and_colours_go_unused_at_weight_0(fa
 
     assert (CorrespondOptions().color_weight, CorrespondOptions().shape_weight) == (REGISTER_COLOR_WEIGHT,
                                                                                   REGISTER_SHAPE_WEIGHT)
+    # (and `mmbuild correspond`'s, written out there so that the parser need not import the build)
+    from mmbuild.cli import build_parser
+    args = build_parser().parse_args(["correspond", "scans", "-o", "out"])
+    assert (args.color_weight, args.shape_weight) == (REGISTER_COLOR_WEIGHT, REGISTER_SHAPE_WEIGHT)
     ref, scan = faces[0].mesh, faces[1].mesh.replace(landmarks=None)
     assert scan.has_texture
     knobs = {"color_weight": 0.0, "shape_weight": 0.0, "reference_vertices": 2500}
