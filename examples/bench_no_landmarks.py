@@ -183,19 +183,20 @@ def speed(data, args):
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
         paths = [save_mesh_obj(Path(tmp) / f"{m.name}.obj", m) for m in scans]
-        for threads in (2, 1):
+        for threads, appearance in ((2, True), (2, False), (1, True)):
             b0 = baseline_seconds()
             t0 = time.perf_counter()
-            correspond.transfer_to_each(ref, paths, load_mesh, mode="register", engine=LocalEngine(threads=threads))
+            correspond.transfer_to_each(ref, paths, load_mesh, mode="register", engine=LocalEngine(threads=threads),
+                                        refine_appearance=None if appearance else False)
             secs = (time.perf_counter() - t0) / n
             base = (b0 + baseline_seconds()) / 2
-            rows.append((threads, secs, base))
+            rows.append((threads, appearance, secs, base))
     print(f"\ncorrespondence stage per scan, {n} scans of {', '.join(str(m.n_vertices) for m in scans)} vertices "
           f"(loading included), reference of {ref.n_vertices} vertices")
-    print("| threads | s per scan | in baselines (sorting 2^20 doubles: ms) |")
-    print("|---|---|---|")
-    for threads, secs, base in rows:
-        print(f"| {threads} | {secs:.2f} | {secs / base:.0f} ({1000 * base:.0f} ms) |")
+    print("| threads | appearance refinement | s per scan | in baselines (sorting 2^20 doubles: ms) |")
+    print("|---|---|---|---|")
+    for threads, appearance, secs, base in rows:
+        print(f"| {threads} | {'on' if appearance else 'off'} | {secs:.2f} | {secs / base:.0f} ({1000 * base:.0f} ms) |")
 
 
 def main():

@@ -254,14 +254,16 @@ def _cmd_correspond(args) -> int:
     first = []
     if ref_src is None and method == "register" and len(todo) >= STEPPING_STONE_MIN:
         ref, first, todo, via = _cli_stepping_stone(todo, load, out / "eigenbasis", skip,
-                                                    color_weight=args.color_weight, shape_weight=args.shape_weight)
+                                                    color_weight=args.color_weight, shape_weight=args.shape_weight,
+                                                    refine_appearance=None if args.appearance else False)
         if via is not None:
             ref_label = f"{via} (its landmarks from {ref_label})"
     done = first + transfer_to_each(ref, todo, load, k=args.k, mode="register" if method == "register" else
                             "groupwise" if args.groupwise else "pairwise",
                             orthonormal=args.orthonormal, refine=args.refine, gmds=method == "gmds",
                             cache_dir=out / "eigenbasis", progress=progress(not args.quiet), on_fault=skip,
-                            color_weight=args.color_weight, shape_weight=args.shape_weight)
+                            color_weight=args.color_weight, shape_weight=args.shape_weight,
+                            refine_appearance=None if args.appearance else False)
     mode = ("pairwise functional maps + GMDS" if method == "gmds" else "registration" if method == "register"
             else f"{'groupwise' if args.groupwise else 'pairwise'} functional maps")
     for src, r in done:
@@ -277,7 +279,8 @@ def _cmd_correspond(args) -> int:
     return 0 if done or not todo else 1
 
 
-def _cli_stepping_stone(todo: list, load, cache_dir, skip, *, color_weight: float, shape_weight: float):
+def _cli_stepping_stone(todo: list, load, cache_dir, skip, *, color_weight: float, shape_weight: float,
+                        refine_appearance: bool | None):
     """The build's stepping stone (:func:`mmbuild.correspond.transfer.try_stepping_stone`) for
     ``mmbuild correspond``: returns (reference, [(src, transfer)] done, scans left, the stone's
     name or ``None``)."""
@@ -290,7 +293,8 @@ def _cli_stepping_stone(todo: list, load, cache_dir, skip, *, color_weight: floa
     if not first:
         return shipped, [], todo[1:], None
     st = try_stepping_stone(load(a).replace(landmarks=first[0][1].landmarks), lambda: load(b), b.name,
-                            cache_dir=cache_dir, color_weight=color_weight, shape_weight=shape_weight)
+                            cache_dir=cache_dir, color_weight=color_weight, shape_weight=shape_weight,
+                            refine_appearance=refine_appearance)
     if st is None:
         return shipped, first, todo[1:], None
     return st.reference, first + [(b, st.second)], todo[2:], (a.path.name if st.used else None)
@@ -635,6 +639,9 @@ def build_parser() -> argparse.ArgumentParser:
     co.add_argument("--shape-weight", dest="shape_weight", type=_number(0, 1000), default=60.0,
                     help="register from a landmarked scan: mm per 1/50 mm^-1 of mean curvature (0: none; for a "
                          "reference from another scanner)")
+    co.add_argument("--appearance", action=argparse.BooleanOptionalAction, default=True,
+                    help="register from a landmarked scan: move the landmarks where the scan's skin pattern (brows, "
+                         "eyes, lips) matches the reference's")
     co.set_defaults(func=_cmd_correspond)
 
     ft = command("fit", "fit a built model to new scans (robust ICP under the model prior)")

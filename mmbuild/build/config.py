@@ -146,6 +146,10 @@ class CorrespondOptions(_Section):
         of smoothed mean curvature in the closest-point search. Meant for scans from one source:
         set 0 when the landmarked scan comes from another scanner than the others (their
         curvature need not match). The shipped face never uses it.
+    appearance : bool
+        ``"register"`` from a landmarked scan (or the stepping stone): move the registered
+        landmarks where the scan's skin pattern (brows, eyes, lips) matches the reference's
+        (:func:`mmbuild.correspond.appearance.refine_landmarks`). The shipped face never does.
     """
 
     _name = "correspond"
@@ -156,6 +160,7 @@ class CorrespondOptions(_Section):
     extrinsic: bool = _opt(False, "bool")
     color_weight: float = _opt(3.0, "float", 0.0, 100.0)
     shape_weight: float = _opt(60.0, "float", 0.0, 1000.0)
+    appearance: bool = _opt(True, "bool")
 
 
 @dataclass(frozen=True)

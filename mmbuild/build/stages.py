@@ -226,7 +226,8 @@ def correspond_stage(ctx: StageContext, scans: list[Scan]) -> tuple[dict, set]:
     ckey = {"ref": source_key(ref.source) if ref is not None else ref_mesh.source, "mode": c.mode,
             "k": c.k, "ortho": c.orthonormal, "refine": refine, "v": CACHE_VERSION,
             "landmarks": "barycentric", "spectral_every": list(SPECTRAL_EVERY),
-            "extrinsic": c.extrinsic, "cv": CORRESPOND_VERSION, "weights": [c.color_weight, c.shape_weight]}
+            "extrinsic": c.extrinsic, "cv": CORRESPOND_VERSION, "weights": [c.color_weight, c.shape_weight],
+            "appearance": c.appearance}
 
     def fault(item, exc):
         ctx.faults.record(item[0], "correspond", exc)
@@ -295,7 +296,8 @@ def _stepping_stone(ctx: StageContext, shipped: TexturedMesh, ckey: dict, need: 
     if info.get("key") != key:
         st = try_stepping_stone(mesh_a, lambda: _load_checked(b, cfg, landmarks=False), b.name,
                                 cache_dir=paths.eigenbasis, color_weight=cfg.correspond.color_weight,
-                                shape_weight=cfg.correspond.shape_weight)
+                                shape_weight=cfg.correspond.shape_weight,
+                                refine_appearance=None if cfg.correspond.appearance else False)
         if st is None:
             return None, got
         info = {"key": key, "stone": st.used, "departure_shipped": st.departure_shipped,
@@ -346,7 +348,7 @@ def _transfer_cached(ctx: StageContext, ref_mesh: TexturedMesh, ckey: dict, need
                             mode="pairwise" if c.mode == "gmds" else c.mode, orthonormal=c.orthonormal,
                             refine=_refine(c), extrinsic=c.extrinsic, gmds=c.mode == "gmds",
                             cache_dir=paths.eigenbasis, engine=ctx.engine, on_fault=fault, color_weight=c.color_weight,
-                            shape_weight=c.shape_weight)
+                            shape_weight=c.shape_weight, refine_appearance=None if c.appearance else False)
     for (s, key), tr in done:
         _save_transfer(paths, s, key, tr)
         result[s.name] = tr.landmarks

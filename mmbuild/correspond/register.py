@@ -29,7 +29,8 @@ from mmbuild.geometry.procrustes import Similarity, procrustes
 from mmbuild.memo import ContentCache, content_key
 from mmbuild.mesh import TexturedMesh, closest_points, vertex_normals
 
-__all__ = ["Decimation", "decimate", "RigidPlacement", "rigid_placement", "Registration", "register_to_scan"]
+__all__ = ["Decimation", "decimate", "RigidPlacement", "rigid_placement", "Registration", "register_to_scan",
+           "appearance_features"]
 
 log = logging.getLogger(__name__)
 
@@ -439,7 +440,20 @@ def _boundary(faces: np.ndarray, n: int, rings: int = 0) -> np.ndarray:
     return b
 
 
-def _appearance(colors) -> np.ndarray:
+def appearance_features(colors) -> np.ndarray:
+    """Standardised appearance features of vertex colours: luminance and two chroma axes
+    (red-green, blue-yellow), each shifted to mean 0 and scaled to standard deviation 1 over the
+    mesh, so skin tone, lighting and texture contrast do not matter.
+
+    Parameters
+    ----------
+    colors : (n, >= 3) float
+        RGB (further channels ignored).
+
+    Returns
+    -------
+    (n, 3) float64
+    """
     c = np.asarray(colors, dtype=np.float64)[:, :3]
     lum = c @ np.array([0.299, 0.587, 0.114])
     feat = np.stack([lum, c[:, 0] - c[:, 1], c[:, 2] - 0.5 * (c[:, 0] + c[:, 1])], axis=1)
@@ -558,8 +572,8 @@ def register_to_scan(ref_vertices: np.ndarray, ref_faces: np.ndarray, ref_evecs:
     Q = np.sort(rng.choice(len(V), size=min(samples, len(V)), replace=False))
     S2 = np.sort(rng.choice(n_r, size=min(2 * samples, n_r), replace=False))  # reverse targets
     use_col = ref_colors is not None and scan_colors is not None and color_weight > 0
-    cX = _appearance(ref_colors) * color_weight if use_col else np.zeros((n_r, 0))
-    cV = _appearance(scan_colors) * color_weight if use_col else np.zeros((len(V), 0))
+    cX = appearance_features(ref_colors) * color_weight if use_col else np.zeros((n_r, 0))
+    cV = appearance_features(scan_colors) * color_weight if use_col else np.zeros((len(V), 0))
     if shape_weight > 0:
         cX = np.hstack([cX, shape_weight * _shape_feature(X, ref_faces, shape_sigma)])
         cV = np.hstack([cV, shape_weight * _shape_feature(V, scan_faces, shape_sigma)])

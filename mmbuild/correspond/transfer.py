@@ -44,7 +44,7 @@ __all__ = ["Spectrum", "spectrum", "lifted_evecs", "LandmarkTransfer", "transfer
 log = logging.getLogger(__name__)
 
 #: Bumped when the transferred landmarks change for the same inputs (build caches key on it).
-CORRESPOND_VERSION = 4  # 4: references above 1.5 REGISTER_REFERENCE_VERTICES registered as a copy
+CORRESPOND_VERSION = 5  # 4: references above 1.5 REGISTER_REFERENCE_VERTICES as a copy; 5: appearance refinement
 
 #: Every n-th HKS time and WKS energy used by the maps (see ``transfer_landmarks``).
 SPECTRAL_EVERY = (3, 10)
@@ -101,6 +101,14 @@ REGISTER_SMOOTH = 1e-2
 #: one landmarked 3.01 -> 3.13 mm spread, 3.65 -> 3.75 mm landmark error; none 3.03 -> 3.24 and
 #: 4.62 -> 5.06 mm.
 REGISTER_SIMILARITY = False
+
+#: Whether :func:`register_landmarks` moves the registered landmarks to where the scan's
+#: appearance matches the reference's (:func:`mmbuild.correspond.appearance.refine_landmarks`;
+#: matched where the skin is patterned, the brows, eyes and lips, and their smoothed shifts carried to
+#: the rest). Hard ICT-FaceKit samples (seeds 12-15, scan 0 onto six others): landmark error before
+#: the build 3.52 -> 2.92 mm. Not from the shipped synthetic face, whose painted skin is not a real
+#: face's (matched, unsmoothed: 5.36 -> 5.35 and 4.70 -> 4.79 mm, the nose moved the wrong way).
+REFINE_APPEARANCE = True
 
 #: With no landmarked scan, at least this many scans to land before the build tries a stepping
 #: stone: the shipped face registered onto the first scan, then that scan, with those landmarks,
@@ -535,7 +543,8 @@ def register_landmarks(reference: TexturedMesh, scan: TexturedMesh, *, k_basis: 
                        schedule=REGISTER_ONLY_SCHEDULE, color_weight: float = REGISTER_COLOR_WEIGHT,
                        cache_dir=None, basis: Eigenbasis | None = None,
                        shape_weight: float | None = None,
-                       reference_vertices: int = REGISTER_REFERENCE_VERTICES) -> LandmarkTransfer:
+                       reference_vertices: int = REGISTER_REFERENCE_VERTICES,
+                       refine_appearance: bool | None = None) -> LandmarkTransfer:
     """Carry the reference's landmarks to a scan by registration alone (no functional map).
 
     The reference is placed on the scan by a landmark-free search over orientations
@@ -549,7 +558,9 @@ def register_landmarks(reference: TexturedMesh, scan: TexturedMesh, *, k_basis: 
     (:func:`registration_reference`), so neither does the reference's. Where the rigid
     search leaves less than ``SUSPECT_OVERLAP`` of a landmarked scan on the scan, the shipped
     face is registered too, the reference is also started from its landmarks, and of the two
-    registrations the one that agrees with them is kept.
+    registrations the one that agrees with them is kept. Last, from a reference that is a scan,
+    the landmarks are moved where the scan's skin pattern matches the reference's
+    (:func:`mmbuild.correspond.appearance.refine_landmarks`, ``refine_appearance``).
 
     Measured (examples/bench_no_landmarks.py ``--stage correspond``, 6 hard ICT scans with
     per-person painted skin): landmark error 3.8 mm from one ICT reference (functional maps
@@ -578,6 +589,10 @@ def register_landmarks(reference: TexturedMesh, scan: TexturedMesh, *, k_basis: 
         feature (``shape_weight`` of :func:`mmbuild.correspond.register.register_to_scan`; 0:
         none). Default: ``REGISTER_SHAPE_WEIGHT`` from a reference that is a scan (of the
         same database, so from the same source), none from the shipped synthetic face.
+    refine_appearance : bool, optional
+        Move the registered landmarks where the scan's appearance matches the reference's
+        (:func:`mmbuild.correspond.appearance.refine_landmarks`; needs colours on both). Default:
+        ``REFINE_APPEARANCE`` from a reference that is a scan, never from the shipped face.
     reference_vertices : int
         A reference of more than 1.5 times this many vertices is registered as a
         vertex-clustered copy of about this many (:func:`registration_reference`; its landmarks
@@ -593,6 +608,8 @@ def register_landmarks(reference: TexturedMesh, scan: TexturedMesh, *, k_basis: 
 
     if shape_weight is None:
         shape_weight = 0.0 if reference.name == SHIPPED_REFERENCE_NAME else REGISTER_SHAPE_WEIGHT
+    if refine_appearance is None:
+        refine_appearance = REFINE_APPEARANCE and reference.name != SHIPPED_REFERENCE_NAME
     if reference.landmarks is None:
         raise InputError(reference.source, "the reference needs landmarks to transfer")
     work = registration_reference(reference, copy_vertices=reference_vertices)
@@ -637,10 +654,19 @@ def register_landmarks(reference: TexturedMesh, scan: TexturedMesh, *, k_basis: 
         lab = work.labels
         off = np.asarray(reference.vertices, dtype=np.float64) - W.vertices[lab]
         Y = Y[lab] + reg.scale * off @ np.asarray(reg.rotation).T
+    landmarks = reg.landmarks
+    if refine_appearance and scan_colors is not None and work.colors is not None:
+        from mmbuild.correspond.appearance import refine_landmarks
+
+        fine = refine_landmarks(W.vertices, work.colors, W.landmarks, reg.vertices, scan.vertices, scan.faces,
+                                scan_colors, landmarks)
+        log.debug("%s: %d landmarks refined by appearance, median shift %.1f mm", scan.name, int(fine.moved.sum()),
+                  float(np.median(fine.shift[fine.moved])) if fine.moved.any() else 0.0)
+        landmarks = fine.landmarks
     tree = cKDTree(scan.vertices)
     p2p = tree.query(Y)[1].astype(np.int64)
-    ids = tree.query(reg.landmarks)[1].astype(np.int64)
-    return LandmarkTransfer(landmarks=reg.landmarks, vertex_ids=ids, C_rs=None, p2p_rs=p2p)
+    ids = tree.query(landmarks)[1].astype(np.int64)
+    return LandmarkTransfer(landmarks=landmarks, vertex_ids=ids, C_rs=None, p2p_rs=p2p)
 
 
 def registration_departure(reference: TexturedMesh, scan: TexturedMesh, tr: LandmarkTransfer, *,
@@ -685,7 +711,8 @@ class SteppingStone:
 
 
 def stepping_stone(stone: TexturedMesh, second: TexturedMesh, *, cache_dir=None,
-                   color_weight: float = REGISTER_COLOR_WEIGHT, shape_weight: float | None = None) -> SteppingStone:
+                   color_weight: float = REGISTER_COLOR_WEIGHT, shape_weight: float | None = None,
+                   refine_appearance: bool | None = None) -> SteppingStone:
     """With no landmarked scan: is a scan landmarked from the shipped face (the stone) a better
     reference for the other scans than the shipped face itself?
 
@@ -707,6 +734,9 @@ def stepping_stone(stone: TexturedMesh, second: TexturedMesh, *, cache_dir=None,
     shape_weight : float, optional
         As :func:`register_landmarks`, for the stone's registration (the shipped face's has
         none: its curvature is a synthetic face's, no scanner's).
+    refine_appearance : bool, optional
+        As :func:`register_landmarks`, for the stone's registration (the shipped face's is never
+        refined). Neither changes the choice, which compares the point maps.
 
     Returns
     -------
@@ -724,7 +754,7 @@ def stepping_stone(stone: TexturedMesh, second: TexturedMesh, *, cache_dir=None,
     # the stone's eigenpairs and registration beside the shipped face's registration, a core each
     with threadpool_limits(1), ThreadPoolExecutor(1, thread_name_prefix="mmbuild-stone") as pool:
         from_stone = pool.submit(register_landmarks, stone, second, cache_dir=cache_dir, color_weight=color_weight,
-                                 shape_weight=shape_weight)
+                                 shape_weight=shape_weight, refine_appearance=refine_appearance)
         tr_ship = register_landmarks(shipped, second, basis=ship_basis, color_weight=color_weight)
         tr_stone = from_stone.result()
     d_ship = registration_departure(shipped, second, tr_ship)
@@ -735,8 +765,8 @@ def stepping_stone(stone: TexturedMesh, second: TexturedMesh, *, cache_dir=None,
 
 
 def try_stepping_stone(stone: TexturedMesh, load_second, second_name: str, *, cache_dir=None,
-                       color_weight: float = REGISTER_COLOR_WEIGHT,
-                       shape_weight: float | None = None) -> SteppingStone | None:
+                       color_weight: float = REGISTER_COLOR_WEIGHT, shape_weight: float | None = None,
+                       refine_appearance: bool | None = None) -> SteppingStone | None:
     """:func:`stepping_stone` onto the scan that ``load_second()`` loads, the choice logged; a
     second scan that fails to load or register (:data:`mmbuild.errors.SCAN_FAULTS`) is logged
     and answered by ``None`` (the shipped face is the reference of every scan).
@@ -749,7 +779,7 @@ def try_stepping_stone(stone: TexturedMesh, load_second, second_name: str, *, ca
         ``load_second() -> TexturedMesh``, the second scan.
     second_name : str
         Its name, for the log.
-    cache_dir, color_weight, shape_weight
+    cache_dir, color_weight, shape_weight, refine_appearance
         As :func:`stepping_stone`.
 
     Returns
@@ -758,7 +788,7 @@ def try_stepping_stone(stone: TexturedMesh, load_second, second_name: str, *, ca
     """
     try:
         st = stepping_stone(stone, load_second(), cache_dir=cache_dir, color_weight=color_weight,
-                            shape_weight=shape_weight)
+                            shape_weight=shape_weight, refine_appearance=refine_appearance)
     except SCAN_FAULTS as exc:
         log.warning("stepping stone %s not tried (%s: %s): the shipped reference for every scan", stone.name,
                     second_name, exc)
@@ -773,7 +803,8 @@ def transfer_to_each(reference: TexturedMesh, items: list, load, *, k: int = 30,
                      orthonormal: bool = False, refine: bool = True, extrinsic: bool = False, gmds: bool = False,
                      cache_dir=None, progress=None, engine=None, on_fault=None,
                      color_weight: float = REGISTER_COLOR_WEIGHT, shape_weight: float | None = None,
-                     reference_vertices: int = REGISTER_REFERENCE_VERTICES) -> list:
+                     reference_vertices: int = REGISTER_REFERENCE_VERTICES,
+                     refine_appearance: bool | None = None) -> list:
     """:func:`transfer_landmarks` from ``reference`` to a collection of scans, one bad scan
     recorded and skipped.
 
@@ -801,9 +832,10 @@ def transfer_to_each(reference: TexturedMesh, items: list, load, *, k: int = 30,
     on_fault : callable, optional
         ``on_fault(item, exc)`` for a scan that cannot be loaded or mapped (one of
         :data:`mmbuild.errors.SCAN_FAULTS`); without it the error is raised.
-    color_weight, shape_weight, reference_vertices
-        As :func:`register_landmarks` (``mode="register"`` only); ``shape_weight`` applies to a
-        reference that is a scan (the shipped face's registrations never use it).
+    color_weight, shape_weight, reference_vertices, refine_appearance
+        As :func:`register_landmarks` (``mode="register"`` only); ``shape_weight`` and
+        ``refine_appearance`` apply to a reference that is a scan (the shipped face's
+        registrations never use them).
 
     Returns
     -------
@@ -833,8 +865,9 @@ def transfer_to_each(reference: TexturedMesh, items: list, load, *, k: int = 30,
     if mode == "register":
         basis = registration_basis(reference, cache_dir=cache_dir, copy_vertices=reference_vertices)
         if reference.name == SHIPPED_REFERENCE_NAME:
-            shape_weight = None  # (its own default: none)
-        knobs = {"color_weight": color_weight, "shape_weight": shape_weight, "reference_vertices": reference_vertices}
+            shape_weight = refine_appearance = None  # (its own defaults: none)
+        knobs = {"color_weight": color_weight, "shape_weight": shape_weight, "reference_vertices": reference_vertices,
+                 "refine_appearance": refine_appearance}
         # (thread-safe, and NumPy and k-d tree queries release Python's lock: a scan per core)
         return per_scan(partial(_register_one, reference, basis, load, knobs), "correspond: registration",
                         threaded=True)
