@@ -39,7 +39,7 @@ from scipy.spatial import cKDTree
 
 from mmbuild.correspond.register import appearance_features
 from mmbuild.errors import InputError
-from mmbuild.mesh import closest_points, vertex_normals
+from mmbuild.mesh import SurfaceQuery, vertex_normals
 
 __all__ = ["AppearanceRefinement", "refine_landmarks", "REFINE_CONTRAST"]
 
@@ -213,7 +213,8 @@ def refine_landmarks(ref_vertices: np.ndarray, ref_colors: np.ndarray, ref_landm
         moved[i], corr[i] = True, best
     if not moved.any():
         return AppearanceRefinement(landmarks=out, moved=moved, shift=shift, correlation=corr)
-    S = closest_points(V, scan_faces, out[moved])[0] - lm[moved]          # the matched shifts, on the surface
+    surface = SurfaceQuery(V, scan_faces)                                  # (built once for both projections)
+    S = surface.closest(out[moved])[0] - lm[moved]                         # the matched shifts, on the surface
     P = lm[moved]
     if smooth > 0:
         W = np.exp(-((P[:, None] - P[None]) ** 2).sum(axis=-1) / (2.0 * smooth ** 2))
@@ -227,6 +228,6 @@ def refine_landmarks(ref_vertices: np.ndarray, ref_colors: np.ndarray, ref_landm
     change = np.linalg.norm(D, axis=1) > 0
     out = lm.copy()
     if change.any():
-        out[change] = closest_points(V, scan_faces, lm[change] + D[change])[0]
+        out[change] = surface.closest(lm[change] + D[change])[0]
     shift = np.linalg.norm(out - lm, axis=1)
     return AppearanceRefinement(landmarks=out, moved=moved, shift=shift, correlation=corr)
