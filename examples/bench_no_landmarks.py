@@ -155,8 +155,9 @@ def correspond_only(scans, args):
         t0 = time.perf_counter()
         if args.method == "register":
             res = [correspond.register_landmarks(rr, m, **json.loads(args.kw)) for m in targets]
-        else:
-            res = correspond.transfer_landmarks(rr, targets, **json.loads(args.kw))
+        else:  # as a build runs them (pairwise unless the keywords say otherwise; refined by appearance)
+            kw = {"mode": "pairwise", **json.loads(args.kw)}
+            res = [tr for _, tr in correspond.transfer_to_each(rr, targets, lambda m: m, **kw)]
         secs = (time.perf_counter() - t0) / len(targets)
         E = np.stack([np.linalg.norm(x.landmarks - t, axis=1) for x, t in zip(res, truth)])
         rows[label] = (E, secs)
@@ -209,7 +210,8 @@ def main():
     ap.add_argument("--stage", choices=("build", "correspond", "speed"), default="build")
     ap.add_argument("--rows", default="all,one,none")
     ap.add_argument("--method", choices=("register", "fmaps"), default="register",
-                    help="--stage correspond: register_landmarks or transfer_landmarks (functional maps)")
+                    help="--stage correspond: register_landmarks or transfer_to_each (functional maps, "
+                         "mode pairwise unless --kw says otherwise)")
     ap.add_argument("--kw", default="{}", help="JSON keyword arguments of that function (--stage correspond)")
     ap.add_argument("--config", default="{}", help="JSON BuildConfig options, e.g. {\"flow.rounds\": 1}")
     ap.add_argument("--out", type=Path, default=None)

@@ -640,8 +640,8 @@ def build_parser() -> argparse.ArgumentParser:
                     help="register from a landmarked scan: mm per 1/50 mm^-1 of mean curvature (0: none; for a "
                          "reference from another scanner)")
     co.add_argument("--appearance", action=argparse.BooleanOptionalAction, default=True,
-                    help="register from a landmarked scan: move the landmarks where the scan's skin pattern (brows, "
-                         "eyes, lips) matches the reference's")
+                    help="from a landmarked scan (every method): move the landmarks where the scan's skin pattern "
+                         "(brows, eyes, lips) matches the reference's")
     co.set_defaults(func=_cmd_correspond)
 
     ft = command("fit", "fit a built model to new scans (robust ICP under the model prior)")

@@ -147,9 +147,10 @@ class CorrespondOptions(_Section):
         set 0 when the landmarked scan comes from another scanner than the others (their
         curvature need not match). The shipped face never uses it.
     appearance : bool
-        ``"register"`` from a landmarked scan (or the stepping stone): move the registered
+        From a landmarked scan (or the stepping stone), in every mode: move the transferred
         landmarks where the scan's skin pattern (brows, eyes, lips) matches the reference's
-        (:func:`mmbuild.correspond.appearance.refine_landmarks`). The shipped face never does.
+        (:func:`mmbuild.correspond.appearance.refine_landmarks`; after the maps:
+        :func:`mmbuild.correspond.transfer.refine_transfer`). The shipped face never does.
     """
 
     _name = "correspond"

@@ -37,14 +37,15 @@ from mmbuild.memo import ContentCache, content_key
 from mmbuild.mesh import TexturedMesh, closest_points
 
 __all__ = ["Spectrum", "spectrum", "lifted_evecs", "LandmarkTransfer", "transfer_landmarks", "register_landmarks",
-           "registration_departure", "RegistrationReference", "registration_reference", "registration_basis",
-           "SteppingStone", "stepping_stone", "try_stepping_stone",
+           "refine_transfer", "registration_departure", "RegistrationReference", "registration_reference",
+           "registration_basis", "SteppingStone", "stepping_stone", "try_stepping_stone",
            "transfer_to_each", "shipped_reference", "SHIPPED_REFERENCE_NAME"]
 
 log = logging.getLogger(__name__)
 
 #: Bumped when the transferred landmarks change for the same inputs (build caches key on it).
-CORRESPOND_VERSION = 5  # 4: references above 1.5 REGISTER_REFERENCE_VERTICES as a copy; 5: appearance refinement
+CORRESPOND_VERSION = 6  # 4: references above 1.5 REGISTER_REFERENCE_VERTICES as a copy; 5: appearance refinement;
+#                          6: the refinement in the functional-map modes too
 
 #: Every n-th HKS time and WKS energy used by the maps (see ``transfer_landmarks``).
 SPECTRAL_EVERY = (3, 10)
@@ -656,17 +657,63 @@ def register_landmarks(reference: TexturedMesh, scan: TexturedMesh, *, k_basis: 
         Y = Y[lab] + reg.scale * off @ np.asarray(reg.rotation).T
     landmarks = reg.landmarks
     if refine_appearance and scan_colors is not None and work.colors is not None:
-        from mmbuild.correspond.appearance import refine_landmarks
-
-        fine = refine_landmarks(W.vertices, work.colors, W.landmarks, reg.vertices, scan.vertices, scan.faces,
-                                scan_colors, landmarks)
-        log.debug("%s: %d landmarks refined by appearance, median shift %.1f mm", scan.name, int(fine.moved.sum()),
-                  float(np.median(fine.shift[fine.moved])) if fine.moved.any() else 0.0)
-        landmarks = fine.landmarks
+        landmarks = _appearance_refined(W.vertices, work.colors, W.landmarks, reg.vertices, scan, scan_colors,
+                                        landmarks)
     tree = cKDTree(scan.vertices)
     p2p = tree.query(Y)[1].astype(np.int64)
     ids = tree.query(landmarks)[1].astype(np.int64)
     return LandmarkTransfer(landmarks=landmarks, vertex_ids=ids, C_rs=None, p2p_rs=p2p)
+
+
+def _appearance_refined(ref_vertices, ref_colors, ref_landmarks, deformed, scan: TexturedMesh, scan_colors,
+                        landmarks) -> np.ndarray:
+    """:func:`mmbuild.correspond.appearance.refine_landmarks` of ``landmarks`` on ``scan`` (logged)."""
+    from mmbuild.correspond.appearance import refine_landmarks
+
+    fine = refine_landmarks(ref_vertices, ref_colors, ref_landmarks, deformed, scan.vertices, scan.faces,
+                            scan_colors, landmarks)
+    log.debug("%s: %d landmarks refined by appearance, median shift %.1f mm", scan.name, int(fine.moved.sum()),
+              float(np.median(fine.shift[fine.moved])) if fine.moved.any() else 0.0)
+    return fine.landmarks
+
+
+def refine_transfer(reference: TexturedMesh, scan: TexturedMesh, tr: LandmarkTransfer) -> LandmarkTransfer:
+    """A functional-map transfer's landmarks refined by local appearance
+    (:func:`mmbuild.correspond.appearance.refine_landmarks`), the reference carried onto the scan
+    by the transfer's point map ``tr.p2p_rs``.
+
+    The maps' landmarks are further off than a registration's, and their error is as smooth: on
+    hard ICT-FaceKit samples (``examples/bench_no_landmarks.py`` seeds 12 and 13, scan 0 mapped
+    pairwise onto five others each) 5.26 -> 4.09 and 5.02 -> 3.90 mm (brows 5.4 -> 3.3, eyes 8.4
+    -> 6.1 and 5.2 -> 3.9 mm) for 0.2-0.4 s a scan.
+
+    Parameters
+    ----------
+    reference : TexturedMesh
+        With ``landmarks`` and a texture or vertex colours.
+    scan : TexturedMesh
+    tr : LandmarkTransfer
+        From ``reference`` to ``scan``; ``tr.p2p_rs`` of shape ``(reference.n_vertices,)``.
+
+    Returns
+    -------
+    LandmarkTransfer
+        ``tr`` with the refined ``landmarks`` and their ``vertex_ids`` (the map unchanged);
+        ``tr`` itself where either mesh has no colours.
+    """
+    if reference.landmarks is None:
+        raise InputError(reference.source, "the reference needs landmarks to refine")
+    p2p = np.asarray(tr.p2p_rs, dtype=np.int64)
+    if p2p.shape != (reference.n_vertices,):
+        raise InputError("tr.p2p_rs", f"must have shape ({reference.n_vertices},) (one scan vertex per reference "
+                                      f"vertex), got {p2p.shape}")
+    ref_colors, scan_colors = _colors(reference), _colors(scan)
+    if ref_colors is None or scan_colors is None:
+        return tr
+    lm = _appearance_refined(reference.vertices, ref_colors, reference.landmarks, scan.vertices[p2p], scan,
+                             scan_colors, tr.landmarks)
+    ids = cKDTree(scan.vertices).query(lm)[1].astype(np.int64)
+    return dataclasses.replace(tr, landmarks=lm, vertex_ids=ids)
 
 
 def registration_departure(reference: TexturedMesh, scan: TexturedMesh, tr: LandmarkTransfer, *,
@@ -832,10 +879,13 @@ def transfer_to_each(reference: TexturedMesh, items: list, load, *, k: int = 30,
     on_fault : callable, optional
         ``on_fault(item, exc)`` for a scan that cannot be loaded or mapped (one of
         :data:`mmbuild.errors.SCAN_FAULTS`); without it the error is raised.
-    color_weight, shape_weight, reference_vertices, refine_appearance
-        As :func:`register_landmarks` (``mode="register"`` only); ``shape_weight`` and
-        ``refine_appearance`` apply to a reference that is a scan (the shipped face's
-        registrations never use them).
+    color_weight, shape_weight, reference_vertices
+        As :func:`register_landmarks` (``mode="register"`` only); ``shape_weight`` applies to a
+        reference that is a scan (the shipped face's registrations never use it).
+    refine_appearance : bool, optional
+        Refine the landmarks by local appearance: in :func:`register_landmarks`, or after the
+        maps (and GMDS) by :func:`refine_transfer`. Default: ``REFINE_APPEARANCE`` from a reference
+        that is a scan; never from the shipped face.
 
     Returns
     -------
@@ -871,6 +921,8 @@ def transfer_to_each(reference: TexturedMesh, items: list, load, *, k: int = 30,
         # (thread-safe, and NumPy and k-d tree queries release Python's lock: a scan per core)
         return per_scan(partial(_register_one, reference, basis, load, knobs), "correspond: registration",
                         threaded=True)
+    appearance = (REFINE_APPEARANCE if refine_appearance is None else bool(refine_appearance)) and \
+        reference.name != SHIPPED_REFERENCE_NAME
     ref_spec = spectrum(reference, cache_dir=cache_dir)
     if mode == "groupwise":
         loaded = eng.try_map(partial(_load_with_spectrum, load, cache_dir), items, desc="correspond: spectra")
@@ -885,9 +937,17 @@ def transfer_to_each(reference: TexturedMesh, items: list, load, *, k: int = 30,
         transfers = transfer_landmarks(reference, [m for _, m, _ in ok], k=k, mode="groupwise",
                                        orthonormal=orthonormal, refine=refine, extrinsic=extrinsic,
                                        spectra=[ref_spec] + [sp for _, _, sp in ok])
-        return [(item, tr) for (item, _, _), tr in zip(ok, transfers)]
-    return per_scan(partial(_transfer_one, reference, ref_spec, load, cache_dir, k, refine, extrinsic, gmds),
-                    "correspond: maps")
+        if not appearance:
+            return [(item, tr) for (item, _, _), tr in zip(ok, transfers)]
+        done = []
+        for (item, m, _), tr in zip(ok, transfers):
+            try:
+                done.append((item, refine_transfer(reference, m, tr)))
+            except SCAN_FAULTS as exc:
+                fault(item, exc)
+        return done
+    return per_scan(partial(_transfer_one, reference, ref_spec, load, cache_dir, k, refine, extrinsic, gmds,
+                            appearance), "correspond: maps")
 
 
 def _register_one(reference, basis, load, knobs, item):
@@ -899,10 +959,12 @@ def _load_with_spectrum(load, cache_dir, item):
     return m, spectrum(m, cache_dir=cache_dir)
 
 
-def _transfer_one(reference, ref_spec, load, cache_dir, k, refine, extrinsic, gmds, item):
+def _transfer_one(reference, ref_spec, load, cache_dir, k, refine, extrinsic, gmds, appearance, item):
     m, sp = _load_with_spectrum(load, cache_dir, item)
     tr = transfer_landmarks(reference, [m], k=k, refine=refine, extrinsic=extrinsic, spectra=[ref_spec, sp])[0]
-    return gmds_refined(reference, m, tr) if gmds else tr
+    if gmds:
+        tr = gmds_refined(reference, m, tr)
+    return refine_transfer(reference, m, tr) if appearance else tr
 
 
 def gmds_refined(reference: TexturedMesh, scan: TexturedMesh, tr: "LandmarkTransfer", **kw) -> "LandmarkTransfer":

@@ -146,3 +146,59 @@ def test_the_switch_reaches_each_scan_and_the_shipped_face_is_never_refined():
     shipped = shipped_reference()
     np.testing.assert_array_equal(register_landmarks(shipped, scan).landmarks,
                                   register_landmarks(shipped, scan, refine_appearance=False).landmarks)
+
+
+def test_functional_map_landmarks_are_refined_too():
+    """ICT-FaceKit people as above, mapped pairwise by functional maps: :func:`refine_transfer`,
+    carrying the reference by the maps' point map, brings the brows, eyes and lips (and the whole
+    set) closer to the true landmarks and leaves the map as it was."""
+    from conftest import require_data
+
+    from mmbuild.correspond.transfer import refine_transfer, transfer_to_each
+    from mmbuild.datasets import ict
+
+    require_data("ict-facekit")
+    data = ict.load_ict(ict.DEFAULT)
+    rng = np.random.default_rng(5)
+    scans = [ict.make_ict_scan(data, identity=ict.random_identity(rng, scale=1.5), n_vertices=12000,
+                               noise_mm=0.2, seed=40 + i, texture_size=256, texture_seed=40 + i,
+                               name=f"p{i}")[0] for i in range(3)]
+    ref = scans[0]
+    patterned = np.r_[17:27, 36:68]
+    maps = transfer_to_each(ref, [m.replace(landmarks=None) for m in scans[1:]], lambda m: m, mode="pairwise",
+                            refine_appearance=False)
+    gain, gain_all = [], []
+    for (m, raw), truth in zip(maps, scans[1:]):
+        fine = refine_transfer(ref, m, raw)
+        np.testing.assert_array_equal(fine.p2p_rs, raw.p2p_rs)
+        assert fine.C_rs is raw.C_rs
+        e_raw = np.linalg.norm(raw.landmarks - truth.landmarks, axis=1)
+        e_fine = np.linalg.norm(fine.landmarks - truth.landmarks, axis=1)
+        gain.append(e_raw[patterned].mean() - e_fine[patterned].mean())
+        gain_all.append(e_raw.mean() - e_fine.mean())
+        print(f"{m.name}: maps, brows, eyes, lips {e_raw[patterned].mean():.2f} -> {e_fine[patterned].mean():.2f} mm, "
+              f"all {e_raw.mean():.2f} -> {e_fine.mean():.2f} mm")
+    assert min(gain) > 0.0 and np.mean(gain) > 0.3 and np.mean(gain_all) > 0.2
+
+
+def test_the_switch_reaches_the_map_modes_and_bad_maps_are_refused():
+    """`transfer_to_each` in the functional-map modes refines by default (the result is
+    :func:`refine_transfer` of the unrefined one), not with ``refine_appearance=False``, never from the
+    shipped face; a point map of the wrong length is refused by name."""
+    from mmbuild.correspond.transfer import refine_transfer, shipped_reference, transfer_to_each
+    from mmbuild.datasets import synth
+
+    faces = synth.make_database(2, seed=3, n_vertices=5000, pose="random", atlas="shuffled")
+    ref, scan = faces[0].mesh, faces[1].mesh.replace(landmarks=None)
+    for mode in ("pairwise", "groupwise"):
+        (_, off), = transfer_to_each(ref, [scan], lambda m: m, mode=mode, refine_appearance=False)
+        (_, on), = transfer_to_each(ref, [scan], lambda m: m, mode=mode)
+        np.testing.assert_allclose(on.landmarks, refine_transfer(ref, scan, off).landmarks, atol=1e-9)
+        assert np.abs(on.landmarks - off.landmarks).max() > 1e-3
+        np.testing.assert_array_equal(on.p2p_rs, off.p2p_rs)
+    shipped = shipped_reference()
+    (_, a), = transfer_to_each(shipped, [scan], lambda m: m, mode="pairwise", refine_appearance=True)
+    (_, b), = transfer_to_each(shipped, [scan], lambda m: m, mode="pairwise", refine_appearance=False)
+    np.testing.assert_array_equal(a.landmarks, b.landmarks)
+    with pytest.raises(InputError, match="p2p_rs"):
+        refine_transfer(ref, scan, off.__class__(off.landmarks, off.vertex_ids, off.C_rs, off.p2p_rs[:-1]))
