@@ -245,6 +245,10 @@ def _cmd_correspond(args) -> int:
             raise InputError(args.scans_dir, "no landmarked scan in it is usable (one landmarked reference is needed)")
         ref = shipped_reference()
         log.info("no scan has landmarks: landmarks from the shipped reference %s", SHIPPED_REFERENCE_NAME)
+        if method != "register":
+            log.warning("the shipped reference is registered onto the scans (--method %s needs a landmarked scan)",
+                        method)
+            method = "register"
     ref_label = ref_src.path.name if ref_src is not None else f"the shipped reference {SHIPPED_REFERENCE_NAME}"
     todo = [s for s in scans if s.path in marked and s is not ref_src and (args.all or not marked[s.path])]
 

@@ -128,7 +128,9 @@ class CorrespondOptions(_Section):
         (:func:`mmbuild.correspond.transfer.transfer_landmarks`). ``"gmds"``: pairwise maps
         refined by GMDS, the minimum-distortion embedding of "Face2Face"
         (:func:`mmbuild.correspond.transfer.gmds_refined`; meant for scans of one person).
-        ``"off"``: they fail instead.
+        ``"off"``: they fail instead. The map modes need a landmarked scan: the shipped face is
+        always registered (maps from it put hard ICT-FaceKit scans' landmarks 35 mm off, against
+        5 mm registered).
     k : int
         Functional map size (the map modes).
     orthonormal : bool

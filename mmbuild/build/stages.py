@@ -222,8 +222,13 @@ def correspond_stage(ctx: StageContext, scans: list[Scan]) -> tuple[dict, set]:
                  SHIPPED_REFERENCE_NAME, ref_mesh.source, ref_mesh.n_vertices)
     ref_name = ref.name if ref is not None else SHIPPED_REFERENCE_NAME
     c = cfg.correspond
+    mode = c.mode
+    if ref is None and mode != "register":
+        log.warning("no scan has landmarks: the shipped reference is registered onto the scans (correspond.mode = "
+                    "%r needs a landmarked scan)", mode)
+        mode = "register"
     refine = _refine(c)
-    ckey = {"ref": source_key(ref.source) if ref is not None else ref_mesh.source, "mode": c.mode,
+    ckey = {"ref": source_key(ref.source) if ref is not None else ref_mesh.source, "mode": mode,
             "k": c.k, "ortho": c.orthonormal, "refine": refine, "v": CACHE_VERSION,
             "landmarks": "barycentric", "spectral_every": list(SPECTRAL_EVERY),
             "extrinsic": c.extrinsic, "cv": CORRESPOND_VERSION, "weights": [c.color_weight, c.shape_weight],
@@ -234,7 +239,7 @@ def correspond_stage(ctx: StageContext, scans: list[Scan]) -> tuple[dict, set]:
         bad.add(item[0].name)
 
     result, got = {}, {}
-    if ref is None and c.mode == "register" and len(need) >= STEPPING_STONE_MIN:
+    if ref is None and mode == "register" and len(need) >= STEPPING_STONE_MIN:
         stone, got = _stepping_stone(ctx, ref_mesh, ckey, need, fault)
         result.update(got)
         if stone is not None:
@@ -244,7 +249,7 @@ def correspond_stage(ctx: StageContext, scans: list[Scan]) -> tuple[dict, set]:
         need = [s for s in need if s.name not in result and s.name not in bad]
     done = _transfer_cached(ctx, ref_mesh, ckey, need, fault)
     result.update(done)
-    how = {"gmds": "functional-map + GMDS", "register": "registered"}.get(c.mode, "functional-map")
+    how = {"gmds": "functional-map + GMDS", "register": "registered"}.get(mode, "functional-map")
     log.info("%s landmarks for %d scan(s) from reference %s%s", how, len(done), ref_name,
              f" (and {len(got)} while choosing the reference: {', '.join(got)})" if got else "")
     return result, bad
@@ -325,6 +330,7 @@ def _transfer_cached(ctx: StageContext, ref_mesh: TexturedMesh, ckey: dict, need
     from mmbuild.correspond.transfer import transfer_to_each
 
     cfg, paths, c = ctx.cfg, ctx.paths, ctx.cfg.correspond
+    mode = ckey["mode"]  # (the configured mode, or "register" from the shipped reference)
     result, todo = {}, []
     for s in need:
         f, kf = paths.transferred_landmarks(s.name), paths.transfer_key(s.name)
@@ -335,7 +341,7 @@ def _transfer_cached(ctx: StageContext, ref_mesh: TexturedMesh, ckey: dict, need
             todo.append((s, key))
     if not todo:
         return result
-    if c.mode == "groupwise":
+    if mode == "groupwise":
         # the whole collection at once (a cached scan is recomputed with the others)
         todo = [(s, _transfer_key(ckey, s)) for s in need]
     if loaded is not None and len(need) != 1:
@@ -345,8 +351,8 @@ def _transfer_cached(ctx: StageContext, ref_mesh: TexturedMesh, ckey: dict, need
         return loaded if loaded is not None else _load_checked(item[0], cfg, landmarks=False)
 
     done = transfer_to_each(ref_mesh, todo, load, k=c.k,
-                            mode="pairwise" if c.mode == "gmds" else c.mode, orthonormal=c.orthonormal,
-                            refine=_refine(c), extrinsic=c.extrinsic, gmds=c.mode == "gmds",
+                            mode="pairwise" if mode == "gmds" else mode, orthonormal=c.orthonormal,
+                            refine=_refine(c), extrinsic=c.extrinsic, gmds=mode == "gmds",
                             cache_dir=paths.eigenbasis, engine=ctx.engine, on_fault=fault, color_weight=c.color_weight,
                             shape_weight=c.shape_weight, refine_appearance=None if c.appearance else False)
     for (s, key), tr in done:

@@ -147,6 +147,25 @@ def test_build_without_any_landmarks(tmp_path, gl_rasteriser, caplog):
     assert out[True].mean < 1.7 * out[False].mean
 
 
+def test_a_map_mode_build_without_landmarks_registers_the_shipped_face(tmp_path, gl_rasteriser, caplog):
+    """`correspond.mode = "pairwise"` with no landmarked scan: maps from the synthetic face are not
+    trusted (hard ICT scans: 35 mm), so the build registers it onto the scans, and says so."""
+    import logging
+
+    faces = synth.make_database(2, seed=5, n_vertices=5000, pose="random", atlas="shuffled")
+    scans = [f.mesh.replace(name=f"f{i}", landmarks=None) for i, f in enumerate(faces)]
+    cfg = BuildConfig.from_dict({"uv.size": 128, "template.spacing": 2.0, "correspond.mode": "pairwise"})
+    with caplog.at_level(logging.INFO, logger="mmbuild.build"):
+        res = build(scans, tmp_path / "out", cfg, rasteriser=gl_rasteriser)
+    assert len(res.names) == 2 and not res.failed
+    said = [r.getMessage() for r in caplog.records]
+    assert any("correspond.mode = 'pairwise' needs a landmarked scan" in m for m in said)
+    assert any("registered landmarks for 2 scan(s) from reference mmbuild-mean-face" in m for m in said)
+    for i, f in enumerate(faces):
+        got = np.load(tmp_path / "out" / "cache" / "correspond" / f"f{i}.landmarks.npy")
+        assert np.linalg.norm(got - f.mesh.landmarks, axis=1).mean() < 2.5
+
+
 def test_registration_departure_known_answers(faces):
     """Zero for a similarity copy of the reference, about the bend for a bent copy."""
     from mmbuild.correspond.transfer import LandmarkTransfer, registration_departure
@@ -421,6 +440,13 @@ def test_cli_correspond_without_any_landmarks(tmp_path, capfd):
         assert not (tmp_path / "out" / f"s{i}.fmap.npy").exists()
     assert main(["correspond", str(scans), "-o", str(tmp_path / "o2"), "-q", "--groupwise"]) == 2
     assert "--groupwise" in capfd.readouterr().err
+    # maps need a landmarked scan: from the shipped face the scans are registered, and it says so
+    assert main(["correspond", str(scans), "-o", str(tmp_path / "maps"), "-q", "--method", "fmaps"]) == 0
+    said = capfd.readouterr()
+    assert "--method fmaps needs a landmarked scan" in said.err and "registration from the shipped" in said.out
+    for i in range(len(faces)):
+        np.testing.assert_array_equal(load_landmarks(tmp_path / "maps" / f"s{i}.ljson"),
+                                      load_landmarks(tmp_path / "out" / f"s{i}.ljson"))
     # geometry only: other landmarks, as near the truth
     assert main(["correspond", str(scans), "-o", str(tmp_path / "geo"), "-q", "--color-weight", "0"]) == 0
     for i, f in enumerate(faces):
