@@ -91,35 +91,51 @@ def test_refinement_refuses_bad_input_by_name():
         refine_landmarks(Xr, Cr, lm, Xr, Xr, Fr, Cr, lm, reach=0.0)
 
 
-def test_real_scans_brows_eyes_and_lips_move_closer_to_the_truth():
-    """ICT-FaceKit people (identity weights 1.5 sigma, posed, textured per person): one registered
-    onto the others; the appearance-refined brows, eyes and lips are closer to the true landmarks,
-    and so is the whole set (the jaw and nose, plain skin, moved with them); the point map is the
-    registration's."""
+#: The brows, eyes and lips of the 68 iBUG landmarks (patterned skin).
+PATTERNED = np.r_[17:27, 36:68]
+
+
+@pytest.fixture(scope="module")
+def ict_people():
+    """Three ICT-FaceKit people (identity weights 1.5 sigma, posed, textured per person), 12k
+    vertices each; skipped without ``../shared``."""
     from conftest import require_data
 
-    from mmbuild.correspond.transfer import register_landmarks
     from mmbuild.datasets import ict
 
     require_data("ict-facekit")
     data = ict.load_ict(ict.DEFAULT)
     rng = np.random.default_rng(5)
-    scans = [ict.make_ict_scan(data, identity=ict.random_identity(rng, scale=1.5), n_vertices=12000,
-                               noise_mm=0.2, seed=40 + i, texture_size=256, texture_seed=40 + i,
-                               name=f"p{i}")[0] for i in range(3)]
+    return [ict.make_ict_scan(data, identity=ict.random_identity(rng, scale=1.5), n_vertices=12000,
+                              noise_mm=0.2, seed=40 + i, texture_size=256, texture_seed=40 + i,
+                              name=f"p{i}")[0] for i in range(3)]
+
+
+def _gains(label: str, raw: np.ndarray, fine: np.ndarray, truth: np.ndarray) -> tuple[float, float]:
+    """How much nearer ``truth`` the refined landmarks are (mm): on the patterned skin, and over all."""
+    e_raw, e_fine = (np.linalg.norm(x - truth, axis=1) for x in (raw, fine))
+    print(f"{label}: brows, eyes, lips {e_raw[PATTERNED].mean():.2f} -> {e_fine[PATTERNED].mean():.2f} mm, "
+          f"all {e_raw.mean():.2f} -> {e_fine.mean():.2f} mm")
+    return float(e_raw[PATTERNED].mean() - e_fine[PATTERNED].mean()), float(e_raw.mean() - e_fine.mean())
+
+
+def test_real_scans_brows_eyes_and_lips_move_closer_to_the_truth(ict_people):
+    """ICT-FaceKit people (identity weights 1.5 sigma, posed, textured per person): one registered
+    onto the others; the appearance-refined brows, eyes and lips are closer to the true landmarks,
+    and so is the whole set (the jaw and nose, plain skin, moved with them); the point map is the
+    registration's."""
+    from mmbuild.correspond.transfer import register_landmarks
+
+    scans = ict_people
     ref = scans[0]
-    patterned = np.r_[17:27, 36:68]
     gain, gain_all = [], []
     for m in scans[1:]:
         raw = register_landmarks(ref, m.replace(landmarks=None), refine_appearance=False)
         fine = register_landmarks(ref, m.replace(landmarks=None))
-        e_raw = np.linalg.norm(raw.landmarks - m.landmarks, axis=1)
-        e_fine = np.linalg.norm(fine.landmarks - m.landmarks, axis=1)
         np.testing.assert_array_equal(fine.p2p_rs, raw.p2p_rs)
-        gain.append(e_raw[patterned].mean() - e_fine[patterned].mean())
-        gain_all.append(e_raw.mean() - e_fine.mean())
-        print(f"{m.name}: brows, eyes, lips {e_raw[patterned].mean():.2f} -> {e_fine[patterned].mean():.2f} mm, "
-              f"all {e_raw.mean():.2f} -> {e_fine.mean():.2f} mm")
+        g, g_all = _gains(f"{m.name}, registered", raw.landmarks, fine.landmarks, m.landmarks)
+        gain.append(g)
+        gain_all.append(g_all)
     assert min(gain) > 0.0 and np.mean(gain) > 0.2 and np.mean(gain_all) > 0.1
 
 
@@ -148,23 +164,14 @@ def test_the_switch_reaches_each_scan_and_the_shipped_face_is_never_refined():
                                   register_landmarks(shipped, scan, refine_appearance=False).landmarks)
 
 
-def test_functional_map_landmarks_are_refined_too():
+def test_functional_map_landmarks_are_refined_too(ict_people):
     """ICT-FaceKit people as above, mapped pairwise by functional maps: :func:`refine_transfer`,
     carrying the reference by the maps' point map, brings the brows, eyes and lips (and the whole
     set) closer to the true landmarks and leaves the map as it was."""
-    from conftest import require_data
-
     from mmbuild.correspond.transfer import refine_transfer, transfer_to_each
-    from mmbuild.datasets import ict
 
-    require_data("ict-facekit")
-    data = ict.load_ict(ict.DEFAULT)
-    rng = np.random.default_rng(5)
-    scans = [ict.make_ict_scan(data, identity=ict.random_identity(rng, scale=1.5), n_vertices=12000,
-                               noise_mm=0.2, seed=40 + i, texture_size=256, texture_seed=40 + i,
-                               name=f"p{i}")[0] for i in range(3)]
+    scans = ict_people
     ref = scans[0]
-    patterned = np.r_[17:27, 36:68]
     maps = transfer_to_each(ref, [m.replace(landmarks=None) for m in scans[1:]], lambda m: m, mode="pairwise",
                             refine_appearance=False)
     gain, gain_all = [], []
@@ -172,12 +179,9 @@ def test_functional_map_landmarks_are_refined_too():
         fine = refine_transfer(ref, m, raw)
         np.testing.assert_array_equal(fine.p2p_rs, raw.p2p_rs)
         assert fine.C_rs is raw.C_rs
-        e_raw = np.linalg.norm(raw.landmarks - truth.landmarks, axis=1)
-        e_fine = np.linalg.norm(fine.landmarks - truth.landmarks, axis=1)
-        gain.append(e_raw[patterned].mean() - e_fine[patterned].mean())
-        gain_all.append(e_raw.mean() - e_fine.mean())
-        print(f"{m.name}: maps, brows, eyes, lips {e_raw[patterned].mean():.2f} -> {e_fine[patterned].mean():.2f} mm, "
-              f"all {e_raw.mean():.2f} -> {e_fine.mean():.2f} mm")
+        g, g_all = _gains(f"{m.name}, maps", raw.landmarks, fine.landmarks, truth.landmarks)
+        gain.append(g)
+        gain_all.append(g_all)
     assert min(gain) > 0.0 and np.mean(gain) > 0.3 and np.mean(gain_all) > 0.2
 
 
