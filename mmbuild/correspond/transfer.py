@@ -912,17 +912,15 @@ def transfer_to_each(reference: TexturedMesh, items: list, load, *, k: int = 30,
                 fault(item, out.error)
         return done
 
+    shipped = reference.name == SHIPPED_REFERENCE_NAME
+    appearance = (REFINE_APPEARANCE if refine_appearance is None else bool(refine_appearance)) and not shipped
     if mode == "register":
         basis = registration_basis(reference, cache_dir=cache_dir, copy_vertices=reference_vertices)
-        if reference.name == SHIPPED_REFERENCE_NAME:
-            shape_weight = refine_appearance = None  # (its own defaults: none)
-        knobs = {"color_weight": color_weight, "shape_weight": shape_weight, "reference_vertices": reference_vertices,
-                 "refine_appearance": refine_appearance}
+        knobs = {"color_weight": color_weight, "shape_weight": None if shipped else shape_weight,  # (its own: none)
+                 "reference_vertices": reference_vertices, "refine_appearance": appearance}
         # (thread-safe, and NumPy and k-d tree queries release Python's lock: a scan per core)
         return per_scan(partial(_register_one, reference, basis, load, knobs), "correspond: registration",
                         threaded=True)
-    appearance = (REFINE_APPEARANCE if refine_appearance is None else bool(refine_appearance)) and \
-        reference.name != SHIPPED_REFERENCE_NAME
     ref_spec = spectrum(reference, cache_dir=cache_dir)
     if mode == "groupwise":
         loaded = eng.try_map(partial(_load_with_spectrum, load, cache_dir), items, desc="correspond: spectra")
