@@ -12,7 +12,8 @@ corresponds to reference pixel ``(x, y)`` (:mod:`mmbuild.align.tps` conventions)
    every scan, the optical flow between its currently warped image (source) and
    that mean (target) and composes it into the scan's map. Scans stream
    through (``load`` callbacks and a map store), so only one scan's images are
-   in memory at a time.
+   in memory at a time. Where no landmark anchors the flow, ``split_half``
+   damps each scan's flow by how well two halves of the group agree on it.
 """
 
 from __future__ import annotations
@@ -273,11 +274,15 @@ class FlowRound:
     residual : float
         Mean absolute difference between the warped scans and the reference
         before this round's flow.
+    reliability : float
+        Split-half rounds only (:func:`groupwise_flow`'s ``split_half``): the mean over the
+        scans of the gain their flows were shrunk by (1: the two halves agree; NaN otherwise).
     """
 
     round: int
     mean_flow_px: float
     residual: float
+    reliability: float = float("nan")
 
 
 def _resize_flow(flow: np.ndarray, size) -> np.ndarray:
@@ -326,7 +331,7 @@ def groupwise_flow(n_scans: int, load: Callable[[int], tuple], get_map: Callable
                    put_map: Callable[[int, np.ndarray], None], *, rounds: int = 3,
                    min_coverage: float = 0.5, scale: float = 1.0, flow_kwargs: dict | None = None,
                    anchors: tuple | None = None, target_scans=None, target_rounds: int | None = None,
-                   progress: Callable | None = None, engine=None) -> list:
+                   split_half: bool = False, progress: Callable | None = None, engine=None) -> list:
     """Groupwise optical-flow refinement of every scan's map.
 
     Parameters
@@ -357,6 +362,17 @@ def groupwise_flow(n_scans: int, load: Callable[[int], tuple], get_map: Callable
     target_rounds : int, optional
         Use ``target_scans`` for the first this many rounds only, then all scans
         (default: every round).
+    split_half : bool
+        For flows that no landmark anchors: each scan flows onto the means of two halves of
+        the *other* scans (split by index parity, the scan left out of its own half); it
+        moves by the average of the two flows times ``w = max(0, P - D) / P``, ``P`` the
+        mean power of that average and ``D`` of half the two flows' difference, less the
+        part of it common to all scans (the halves' own offset; unbiased by ``n / (n - 1)``):
+        the Wiener gain of the flow against the noise the halves disagree by. Content that
+        does not correspond between the scans (different people's skin) flows differently
+        onto the two halves and is damped, where composed rounds would add it up. Two flows
+        per scan and round, and the round's flows at the flow's scale held until the gains
+        are known; used with 4 or more scans and no ``target_scans``, else ignored.
     progress : callable, optional
         Wraps an iterable (e.g. a tqdm factory) for progress reporting.
     engine : mmbuild.engine.LocalEngine or DaskEngine, optional
@@ -381,7 +397,12 @@ def groupwise_flow(n_scans: int, load: Callable[[int], tuple], get_map: Callable
     # round instead of two (about 1.4 MB per scan at 1024² and scale 0.25). On a cluster every
     # task warps its own.
     kept = {} if isinstance(eng, LocalEngine) and scale < 1.0 else None
+    halves = split_half and target_scans is None and n_scans >= 4
     for r in range(rounds):
+        if halves:
+            history.append(_split_half_round(r, rounds, n_scans, load, get_map, put_map, min_coverage, scale,
+                                             flow_kwargs, eng))
+            continue
         # 1. the reference: masked mean of the currently warped scans (a sum of per-scan parts)
         use = (np.ones(n_scans, bool) if target_scans is None or (target_rounds is not None and r >= target_rounds)
                else target_scans)
@@ -406,6 +427,82 @@ def groupwise_flow(n_scans: int, load: Callable[[int], tuple], get_map: Callable
         log.info("flow round %d: mean flow %.3f px, residual %.4f", r, stats.mean_flow_px, stats.residual)
         history.append(stats)
     return history
+
+
+def _split_half_round(r, rounds, n, load, get_map, put_map, min_coverage, scale, flow_kwargs, eng) -> FlowRound:
+    """One round of :func:`groupwise_flow` with ``split_half``: the half means, every scan's two
+    flows, their gains, then the maps."""
+    odd = np.arange(n) % 2 == 1
+    sums = tuple(eng.total(partial(_warped_sum, load, get_map, scale, None), [int(i) for i in np.flatnonzero(odd == h)],
+                           desc=f"flow {r + 1}/{rounds}: half means") for h in (False, True))
+    sizes = (int((~odd).sum()), int(odd.sum()))
+    got = eng.map(partial(_split_half_flows, load, get_map, sums, sizes, min_coverage, scale, flow_kwargs), range(n),
+                  desc=f"flow {r + 1}/{rounds}: flows")
+    done = [i for i in range(n) if got[i] is not None]
+    for i in set(range(n)) - set(done):
+        log.warning("scan %d does not overlap the half means; its map is unchanged", i)
+    if not done:
+        return FlowRound(r, 0.0, 0.0, 0.0)
+    # the halves' own offset is common to every scan's two flows (one half sits elsewhere than the
+    # other, as a whole): not noise
+    common = sum(np.where(got[i][2][..., None], got[i][1], 0) for i in done)
+    common /= np.maximum(sum(got[i][2] for i in done), 1)[..., None]
+    gains, moves, items = [], [], []
+    unbias = len(done) / max(len(done) - 1, 1)  # the common part was estimated from these same scans
+    for i in done:
+        mean, diff, ok, _ = got[i]
+        power, noise = float(np.square(mean)[ok].mean()), unbias * float(np.square(diff - common)[ok].mean())
+        gains.append(max(0.0, power - noise) / power if power > 0 else 0.0)
+        flow = (mean * gains[-1]).astype(np.float32)
+        moves.append(float(np.hypot(flow[..., 0], flow[..., 1])[ok].mean()) / scale)
+        items.append((i, flow))
+    eng.map(partial(_compose_flow, get_map, put_map, scale), items, desc=f"flow {r + 1}/{rounds}: maps")
+    px = np.array([got[i][2].sum() for i in done], float)
+    stats = FlowRound(r, float(np.average(moves, weights=px)),
+                      float(sum(got[i][3] for i in done) / px.sum()), float(np.mean(gains)))
+    log.info("flow round %d (split halves): mean flow %.3f px, residual %.4f, reliability %.2f (least %.2f)", r,
+             stats.mean_flow_px, stats.residual, stats.reliability, min(gains))
+    return stats
+
+
+def _mean_of(acc, cnt, least):
+    """The masked mean image (float32) of sums ``acc`` over counts ``cnt``, and its mask."""
+    valid = cnt >= max(1.0, least)
+    return np.where(valid[..., None], acc / np.maximum(cnt, 1)[..., None], 0).astype(np.float32), valid
+
+
+def _split_half_flows(load, get_map, sums, sizes, min_coverage, scale, flow_kwargs, i):
+    """Scan ``i``'s flows onto the two half means, itself left out of its own (at the flow's scale).
+
+    Returns
+    -------
+    (mean of the two flows, half their difference (even half minus odd), pixels both cover
+    (bool), residual sum against the mean of the half means), or None when the scan misses them.
+    """
+    feat, mask = load(i)
+    warped, wmask = warp_with_map(feat, mask, get_map(i))
+    src = _FlowSource.of(warped, wmask, scale)
+    flows, refs, ok = [], [], src.small_mask.copy()
+    for h in (0, 1):
+        acc, cnt, k = sums[h][0], sums[h][1], sizes[h]
+        if h == i % 2:  # the scan itself left out
+            acc, cnt, k = acc - keep_where(warped, wmask, 0.0), cnt - wmask, k - 1
+        target = _FlowTarget.of(*_mean_of(acc, cnt, min_coverage * k), scale)
+        flows.append(estimate_flow(target.image, src.image, mask=target.small_mask, source_mask=src.small_mask,
+                                   **flow_kwargs))
+        refs.append(target.image)
+        ok &= target.small_mask
+    if not ok.any():
+        return None
+    res = cv2.norm(src.image, 0.5 * (refs[0] + refs[1]), cv2.NORM_L1, mask=ok.view(np.uint8)) / src.image.shape[2]
+    return 0.5 * (flows[0] + flows[1]), 0.5 * (flows[0] - flows[1]), ok, res
+
+
+def _compose_flow(get_map, put_map, scale, item):
+    """Composes the flow (at the flow's scale) of ``item = (i, flow)`` into scan ``i``'s map."""
+    i, flow = item
+    m = get_map(i)
+    put_map(i, compose_maps(m, _resize_flow(flow, m.shape[:2]) if scale != 1.0 else flow))
 
 
 def _warped_sum(load, get_map, scale, keep, i):
@@ -684,14 +781,15 @@ def align_scans(scan_pixels: np.ndarray, ref_pixels: np.ndarray, size, load: Cal
                 flow_scale: float = 1.0, flow_kwargs: dict | None = None, anchor: bool = True,
                 target_scans=None, target_rounds: int | None = None, flow_gate: Callable[[], bool] | None = None,
                 same_skin: Callable[[], list] | None = None, same_skin_rounds: int | None = None,
-                local_radius: float | None = None,
+                local_radius: float | None = None, split_half: bool = True,
                 progress: Callable | None = None, engine=None) -> AlignResult:
     """Every scan's map onto the reference: landmark TPS, groupwise flow, landmark re-estimation.
 
     Pass after pass: a TPS through each scan's current landmarks (smoothing by
     ``noise.tps_regularisation`` where the landmarks are noisy), then
     :func:`groupwise_flow` anchored to the landmarks only as strongly as they deserve
-    (``noise.anchor_strength``); between passes, landmarks that came from functional maps
+    (``noise.anchor_strength``), or, where no trusted landmark anchors it, damped by its
+    split-half reliability (``split_half``); between passes, landmarks that came from functional maps
     (not ``trusted``) are re-read from the maps and noisy trusted ones are fused with the
     group's consensus (:func:`consensus_landmarks`), which lowers their noise for the next
     pass.
@@ -736,6 +834,8 @@ def align_scans(scan_pixels: np.ndarray, ref_pixels: np.ndarray, size, load: Cal
         With a smoothing TPS: add back ``noise.anchor_strength`` of each landmark's residual
         through :func:`local_residual` of this radius (px), so landmarks as clean as the
         flow stay (nearly) exact while the map far from them keeps the smooth spline.
+    split_half : bool
+        :func:`groupwise_flow`'s ``split_half`` wherever no trusted landmark anchors the flow.
     progress : callable, optional
     engine : mmbuild.engine.LocalEngine or DaskEngine, optional
         Where the per-scan TPS and flow run (default: here, in order).
@@ -777,14 +877,15 @@ def align_scans(scan_pixels: np.ndarray, ref_pixels: np.ndarray, size, load: Cal
             use_flow = False
             for g in (same_skin() if same_skin is not None else []):
                 history += _flow_within(g, load, get_map, put_map, cur, trusted, ref_pixels, noise, anchor,
-                                        same_skin_rounds or flow_rounds, flow_scale, flow_kwargs, eng)
+                                        same_skin_rounds or flow_rounds, flow_scale, flow_kwargs, split_half, eng)
             break
         anchors = None
         if anchor and trusted.any():
             anchors = (ref_pixels, cur, trusted, noise.anchor_strength)
         history += groupwise_flow(n, load, get_map, put_map, rounds=flow_rounds, scale=flow_scale,
                                   flow_kwargs=flow_kwargs, anchors=anchors, target_scans=target_scans,
-                                  target_rounds=target_rounds, engine=eng)
+                                  target_rounds=target_rounds, split_half=split_half and anchors is None,
+                                  engine=eng)
         if p + 1 < n_pass:
             for j in range(n):
                 if not trusted[j]:
@@ -797,7 +898,7 @@ def align_scans(scan_pixels: np.ndarray, ref_pixels: np.ndarray, size, load: Cal
 
 
 def _flow_within(group, load, get_map, put_map, cur, trusted, ref_pixels, noise, anchor, rounds, scale,
-                 flow_kwargs, engine) -> list:
+                 flow_kwargs, split_half, engine) -> list:
     """:func:`groupwise_flow` among the scans ``group`` only (one person's scans), onto their mean.
 
     (Onto the member whose landmarks lie closest to the reference layout instead, the least
@@ -808,7 +909,8 @@ def _flow_within(group, load, get_map, put_map, cur, trusted, ref_pixels, noise,
     log.info("flow within %d scans that share a skin (%s)", len(g), ", ".join(map(str, g)))
     anchors = (ref_pixels, cur[g], trusted[g], noise.anchor_strength) if anchor and trusted[g].any() else None
     return groupwise_flow(len(g), _Sub(load, g), _Sub(get_map, g), _SubPut(put_map, g), rounds=rounds,
-                          scale=scale, flow_kwargs=flow_kwargs, anchors=anchors, engine=engine)
+                          scale=scale, flow_kwargs=flow_kwargs, anchors=anchors,
+                          split_half=split_half and anchors is None, engine=engine)
 
 
 class _Sub:

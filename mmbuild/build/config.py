@@ -285,6 +285,11 @@ class FlowOptions(_Section):
         Pairwise skin-detail correlation that makes two scans one person's.
     same_skin_rounds : int
         Flow rounds within such a group.
+    split_half : bool
+        Where no hand-placed landmark anchors the flow (no scan has a landmark file, or
+        ``anchor = false``): damp each scan's flow by how well two halves of the group agree
+        on it (``split_half`` of :func:`mmbuild.align.groupwise.groupwise_flow`); false
+        composes the rounds undamped.
     """
 
     _name = "flow"
@@ -304,6 +309,7 @@ class FlowOptions(_Section):
     same_skin: bool = _opt(True, "bool")
     same_skin_threshold: float = _opt(0.15, "float", -1.0, 1.0)
     same_skin_rounds: int = _opt(2, "int", 1, 20)
+    split_half: bool = _opt(True, "bool")
 
 
 @dataclass(frozen=True)

@@ -523,7 +523,7 @@ def _align_group(ctx: StageContext, group, trusted, lm_px, ref_lm, key: str, tra
                            same_skin=same_skin if gate is not None and fl.same_skin else None,
                            same_skin_rounds=fl.same_skin_rounds,
                            local_radius=al.local_radius * ppm if al.local_radius > 0 else None,
-                           engine=ctx.engine)
+                           split_half=fl.split_half, engine=ctx.engine)
     except TPSFailure as exc:
         raise _ScanFault(exc.index, InputError(group[exc.index].scan.label,
                                                f"its landmark thin-plate spline failed ({exc.error})")) from None

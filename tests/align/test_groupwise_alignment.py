@@ -119,6 +119,43 @@ def test_groupwise_flow_at_a_quarter_of_the_size_recovers_the_shift():
     assert maps[1].shape == size + (2,) and hist[-1].residual < hist[0].residual
 
 
+def _six_scans_flowed(feats, *, split_half):
+    size = feats[0].shape[:2]
+    maps = {i: identity_map(size) for i in range(len(feats))}
+    mask = np.ones(size, bool)
+    hist = groupwise_flow(len(feats), lambda i: (feats[i], mask), lambda i: maps[i], maps.__setitem__, rounds=3,
+                          split_half=split_half)
+    inner = (slice(20, 108), slice(20, 108))
+    moved = np.array([(maps[i] - identity_map(size))[inner].reshape(-1, 2) for i in range(len(feats))])
+    return moved, hist
+
+
+def test_split_half_flow_aligns_copies_of_one_pattern():
+    """Six scans of one pattern moved by known shifts: the split-half flow (no anchors) brings
+    them together as the plain rounds do, relative shifts exact to 0.1 px; the halves agree
+    (their own offset, common to all scans, is not counted as noise)."""
+    base = pattern((160, 160), 0)
+    ds = np.array([[0, 0], [3, -2], [-2, 1], [1, 3], [-3, -1], [2, 2]], float)
+    feats = [np.roll(base, (int(d[1]), int(d[0])), axis=(0, 1))[16:144, 16:144] for d in ds]
+    moved, hist = _six_scans_flowed(feats, split_half=True)
+    shift = moved.mean(1)
+    assert np.abs((shift - shift[0]) - (ds - ds[0])).max() < 0.1
+    assert hist[0].reliability > 0.85 and len(hist) == 3
+
+
+def test_split_half_flow_damps_content_that_does_not_correspond():
+    """Six scans of unrelated patterns: nothing corresponds, so the right maps are the
+    identity. Plain composed rounds chase the patterns (4-5 px); the split-half flow finds
+    that its two halves disagree and moves the maps less than half as far."""
+    feats = [pattern((128, 128), 10 + i) for i in range(6)]
+    plain, h_plain = _six_scans_flowed(feats, split_half=False)
+    split, h_split = _six_scans_flowed(feats, split_half=True)
+    far_plain = np.hypot(plain[..., 0], plain[..., 1]).mean()
+    far_split = np.hypot(split[..., 0], split[..., 1]).mean()
+    assert far_plain > 2.0 and far_split < 0.5 * far_plain
+    assert all(h.reliability < 0.5 for h in h_split) and np.isnan(h_plain[0].reliability)
+
+
 def test_groupwise_flow_target_scans_are_checked():
     with pytest.raises(ValueError, match=r"target_scans must be a \(n_scans,\) = \(2,\) bool"):
         groupwise_flow(2, None, None, None, target_scans=np.array([False, False]))

@@ -122,7 +122,7 @@ def test_shipped_reference_is_a_landmarked_face():
 
 def test_build_without_any_landmarks(tmp_path, gl_rasteriser, caplog):
     """No scan has landmarks: the shipped reference gives them all, and the model's
-    correspondence error stays within 1.85x of the fully landmarked build's (issue 12 asks 1.5x)."""
+    correspondence error stays within 1.5x of the fully landmarked build's (issue 12)."""
     import logging
 
     faces = synth.make_database(8, seed=5, n_vertices=7000, pose="random", atlas="shuffled")
@@ -139,13 +139,11 @@ def test_build_without_any_landmarks(tmp_path, gl_rasteriser, caplog):
     print(f"\nbuild, landmarked: {out[False].mean:.3f} mm; no landmarks at all (shipped reference): "
           f"{out[True].mean:.3f} mm (ratio {out[True].mean / out[False].mean:.2f})")
     assert any("shipped reference" in r.getMessage() for r in caplog.records)
-    # measured 0.929 vs 0.529 mm (1.75x) on OpenCV 5.0 and 5.1, 0.825 vs 0.524 mm (1.57x) on 4.14,
-    # whose DIS flow differs from 5.x's by up to 0.2 px: with no landmark anchoring it, the flow's
-    # rounds compose their errors (one round: 0.754 mm, 1.43x, and 0.790 / 0.809 mm against 0.821 /
-    # 0.929 on two more samples; but one ICT-FaceKit person's 8 expressions with no landmarks 0.42 ->
-    # 0.49 mm, so the rounds stay); earlier sessions 0.874 vs 0.532 mm (1.65x), 0.830 mm (1.56x).
-    # Issue 12's 1.5x is not reached; this bound guards the shipped-reference build against regressions
-    assert out[True].mean < 1.85 * out[False].mean
+    # measured 0.710 vs 0.529 mm (1.34x) on OpenCV 5.1: no landmark anchors the flow, so each scan's
+    # flow is damped by how well two halves of the group agree on it (groupwise_flow's split_half);
+    # composed undamped, the rounds added up what does not correspond between these people (0.929 mm,
+    # 1.75x). Two more samples: 0.712 / 0.820 against 0.604 / 0.585 mm landmarked (1.18x / 1.40x)
+    assert out[True].mean < 1.5 * out[False].mean
 
 
 def test_a_map_mode_build_without_landmarks_registers_the_shipped_face(tmp_path, gl_rasteriser, caplog):

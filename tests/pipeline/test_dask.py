@@ -223,3 +223,36 @@ def test_streamed_pca_on_a_cluster_equals_the_in_memory_pca(tmp_path):
     assert got.n_components == ref.n_components
     np.testing.assert_allclose(got.eigenvalues, ref.eigenvalues, rtol=1e-8)
     np.testing.assert_allclose(np.abs(np.sum(got.components * ref.components, axis=1)), 1.0, atol=1e-9)
+
+
+def test_split_half_flow_on_a_cluster_moves_the_maps_as_this_process_does(tmp_path):
+    """The unanchored split-half flow rounds on a LocalCluster (half means summed on the
+    workers, flows and maps there, the gains here): the maps equal this process's."""
+    import cv2
+
+    from mmbuild.align.groupwise import groupwise_flow
+    from mmbuild.align.warps import identity_map
+
+    rng = np.random.default_rng(0)
+    base = cv2.GaussianBlur(rng.random((112, 112)).astype(np.float32), (0, 0), 2.5)[..., None]
+    feats = [np.roll(base, (k % 3 - 1, 2 - k), axis=(0, 1))[8:104, 8:104] for k in range(5)]
+    mask = np.ones((96, 96), bool)
+
+    def run(engine, folder):
+        folder.mkdir()
+        for i in range(5):
+            np.save(folder / f"{i}.npy", identity_map((96, 96)))
+        hist = groupwise_flow(5, lambda i: (feats[i], mask), lambda i: np.load(folder / f"{i}.npy"),
+                              lambda i, m: np.save(folder / f"{i}.npy", m), rounds=2, scale=0.5, split_half=True,
+                              engine=engine)
+        return np.stack([np.load(folder / f"{i}.npy") for i in range(5)]), hist
+
+    here, h_here = run(None, tmp_path / "here")
+    eng = start_engine(workers=2)
+    try:
+        there, h_there = run(eng, tmp_path / "there")
+    finally:
+        eng.close()
+    assert not np.allclose(here, identity_map((96, 96))[None], atol=0.5)  # the maps moved
+    np.testing.assert_allclose(there, here, atol=1e-4)
+    assert [h.reliability for h in h_there] == pytest.approx([h.reliability for h in h_here], abs=1e-6)
