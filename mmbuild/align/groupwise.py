@@ -410,8 +410,7 @@ def groupwise_flow(n_scans: int, load: Callable[[int], tuple], get_map: Callable
             kept.clear()
         acc, cnt = eng.total(partial(_warped_sum, load, get_map, scale, None if kept is None else kept.__setitem__),
                              [i for i in range(n_scans) if use[i]], desc=f"flow {r + 1}/{rounds}: mean")
-        ref_mask = cnt >= max(1.0, min_coverage * int(use.sum()))
-        ref = np.where(ref_mask[..., None], acc / np.maximum(cnt, 1)[..., None], 0).astype(np.float32)
+        ref, ref_mask = _mean_of(acc, cnt, min_coverage * int(use.sum()))
         # 2. every scan's flow against the reference (a task per scan)
         total_flow, total_res, n_px, n_small = 0.0, 0.0, 0, 0
         step = partial(_flow_scan, load, get_map, put_map, _FlowTarget.of(ref, ref_mask, scale), flow_kwargs, anchors,
@@ -438,9 +437,10 @@ def _split_half_round(r, rounds, n, load, get_map, put_map, min_coverage, scale,
     sizes = (int((~odd).sum()), int(odd.sum()))
     got = eng.map(partial(_split_half_flows, load, get_map, sums, sizes, min_coverage, scale, flow_kwargs), range(n),
                   desc=f"flow {r + 1}/{rounds}: flows")
+    for i in range(n):
+        if got[i] is None:
+            log.warning("scan %d does not overlap the half means; its map is unchanged", i)
     done = [i for i in range(n) if got[i] is not None]
-    for i in set(range(n)) - set(done):
-        log.warning("scan %d does not overlap the half means; its map is unchanged", i)
     if not done:
         return FlowRound(r, 0.0, 0.0, 0.0)
     # the halves' own offset is common to every scan's two flows (one half sits elsewhere than the
